@@ -1,0 +1,1 @@
+"""Measurement -> constraint: pure numpy/scipy frontends (no GTSAM, no HTTP)."""

@@ -1,0 +1,1 @@
+"""The estimation core: GTSAM backend, session pipeline, map products, exports."""

@@ -1,0 +1,86 @@
+"""Typed per-session configuration. SI units, radians; every field has a default.
+
+Nested plain pydantic models under one root, :class:`SessionConfig`; unknown
+fields are refused so a typo is an error, not a silently ignored option.
+"""
+from __future__ import annotations
+
+from enum import Enum
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Pose2DConfig(_Strict):
+    x: float = Field(0.0, description="m")
+    y: float = Field(0.0, description="m")
+    theta: float = Field(0.0, description="rad, counter-clockwise")
+
+
+class OdometryNoise(_Strict):
+    """Motion-dependent increment noise (Probabilistic Robotics' alpha model).
+
+    sigma_trans = alpha1*|d| + alpha2*|dθ| + floor_trans_m,
+    sigma_rot   = alpha3*|dθ| + alpha4*|d| + floor_rot_rad.
+    Used when an odometry message carries no covariance.
+    """
+
+    alpha1: float = Field(0.10, ge=0, description="m of translation sigma per m travelled")
+    alpha2: float = Field(0.02, ge=0, description="m of translation sigma per rad turned")
+    alpha3: float = Field(0.10, ge=0, description="rad of rotation sigma per rad turned")
+    alpha4: float = Field(0.05, ge=0, description="rad of rotation sigma per m travelled")
+    floor_trans_m: float = Field(0.005, ge=0)
+    floor_rot_rad: float = Field(0.002, ge=0)
+
+
+class FusionMode(str, Enum):
+    """How the edge between consecutive keyframes is formed."""
+
+    ci = "ci"              # Covariance Intersection of odometry and scan matching (seed 000)
+    icp = "icp"            # scan matching only (odometry is the initial guess)
+    odometry = "odometry"  # odometry only; scans are mapped but not matched
+
+
+class ScanMatching(_Strict):
+    max_range_m: float = Field(30.0, gt=0, description="beams beyond are ignored for matching")
+    min_range_m: float = Field(0.1, ge=0)
+    voxel_m: float = Field(0.05, gt=0, description="downsampling cell of the matched scan")
+    max_iterations: int = Field(40, ge=1, le=500)
+    max_correspondence_m: float = Field(0.5, gt=0, description="association gate of the first iterations")
+    min_correspondence_m: float = Field(0.1, gt=0, description="association gate the schedule shrinks to")
+    range_sigma_m: float = Field(0.02, gt=0, description="laser range noise, for the ICP covariance")
+    submap_keyframes: int = Field(12, ge=1, le=200, description="recent keyframes in the local map")
+    min_inlier_ratio: float = Field(0.3, ge=0, le=1, description="below it a match is rejected")
+
+
+class Keyframes(_Strict):
+    min_distance_m: float = Field(0.25, ge=0)
+    min_rotation_rad: float = Field(0.25, ge=0)
+    min_interval_s: float = Field(0.0, ge=0)
+
+
+class MapConfig(_Strict):
+    resolution_m: float = Field(0.05, gt=0.005, le=2.0)
+    max_range_m: float = Field(30.0, gt=0, description="beams beyond are not traced")
+    log_odds_hit: float = Field(0.9, gt=0)
+    log_odds_miss: float = Field(0.4, gt=0)
+    log_odds_min: float = Field(-4.0, lt=0)
+    log_odds_max: float = Field(4.0, gt=0)
+
+
+class SessionConfig(_Strict):
+    """Everything a session can be told; the defaults suit a 2D indoor robot."""
+
+    base2laser: Pose2DConfig = Field(default_factory=Pose2DConfig, description="laser pose in the base frame")
+    odometry_noise: OdometryNoise = Field(default_factory=OdometryNoise)
+    fusion: FusionMode = FusionMode.ci
+    scan_matching: ScanMatching = Field(default_factory=ScanMatching)
+    keyframes: Keyframes = Field(default_factory=Keyframes)
+    map: MapConfig = Field(default_factory=MapConfig)
+    max_odometry_wait_s: float = Field(
+        1.0, ge=0,
+        description="a scan waits for odometry covering its stamp until a scan this much newer arrives",
+    )
