@@ -1,0 +1,271 @@
+"""Point-to-line and point-to-point ICP with kd-tree association and Censi covariance.
+
+The matcher aligns *source* points (the new scan) to a *reference* point set
+(the previous scan or a local map) carrying normals. Both are 2D, in metres.
+The estimated transform ``ref2src`` maps source points into the reference frame:
+``p_ref = R(theta) q_src + t``.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from frontends.errors import DegenerateMatch
+from frontends.pose2d import rotation, wrap_angle
+
+log = logging.getLogger(__name__)
+
+
+class IcpMetric(str, Enum):
+    point_to_line = "point_to_line"
+    point_to_point = "point_to_point"
+
+
+@dataclass(frozen=True)
+class ReferenceCloud:
+    """Points (m, 2) with unit normals (m, 2), a kd-tree over them, and a normal-quality mask."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    planar: np.ndarray   # (m,) bool: the neighbourhood is line-like, the normal is trustworthy
+    tree: cKDTree
+
+    @property
+    def size(self) -> int:
+        return int(self.points.shape[0])
+
+
+def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float = 0.5) -> ReferenceCloud:
+    """Reference cloud with PCA normals from the ``neighbours`` nearest points.
+
+    points : ndarray (m, 2), reference frame, m
+    """
+    points = np.ascontiguousarray(points, dtype=float)
+    tree = cKDTree(points)
+    m = points.shape[0]
+    k = min(neighbours, m)
+    if k < 3:
+        return ReferenceCloud(points, np.zeros_like(points), np.zeros(m, bool), tree)
+    dist, idx = tree.query(points, k=k, distance_upper_bound=max_radius_m)
+    valid = np.isfinite(dist)
+    idx = np.where(valid, idx, np.arange(m)[:, None])
+    nb = points[idx]                                         # (m, k, 2)
+    w = valid.astype(float)[..., None]
+    count = np.maximum(w.sum(axis=1), 1.0)                   # (m, 1)
+    mean = (nb * w).sum(axis=1) / count
+    d = (nb - mean[:, None, :]) * w
+    cov = np.einsum("mki,mkj->mij", d, d) / count[..., None]
+    evals, evecs = np.linalg.eigh(cov)                       # ascending
+    normals = evecs[:, :, 0]
+    # line-like when the spread across is small against the spread along
+    planar = (count[:, 0] >= 3) & (evals[:, 0] <= 0.1 * np.maximum(evals[:, 1], 1e-12))
+    return ReferenceCloud(points, normals, planar, tree)
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    """ref2src (3,) transform, its covariance (3, 3) in (x, y, theta), and match figures."""
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    information: np.ndarray
+    rmse_m: float            # RMS of inlier residuals
+    quality: float           # seed 003 eq. 9: mean squared inlier residual, m^2 (lower is better)
+    inlier_ratio: float      # inliers / source points
+    inliers: int
+    iterations: int
+    converged: bool
+    degenerate: bool         # the information has a near-null direction (corridor, single wall)
+
+    def with_pose(self, pose) -> "IcpResult":
+        from dataclasses import replace
+        return replace(self, pose=np.asarray(pose, float))
+
+
+@dataclass(frozen=True)
+class IcpParams:
+    max_iterations: int = 40
+    max_correspondence_m: float = 0.5
+    min_correspondence_m: float = 0.1
+    range_sigma_m: float = 0.02
+    metric: IcpMetric = IcpMetric.point_to_line
+    huber_m: float = 0.05
+    tolerance_m: float = 1e-4
+    tolerance_rad: float = 1e-5
+    min_inliers: int = 20
+    degenerate_ratio: float = 1e-3
+
+
+def _gate_schedule(params: IcpParams, it: int) -> float:
+    """Association gate shrinking geometrically from max to min (seed 003: decreasing thresholds)."""
+    frac = min(1.0, it / max(1, params.max_iterations // 3))
+    return params.max_correspondence_m * (params.min_correspondence_m / params.max_correspondence_m) ** frac
+
+
+def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: IcpParams = IcpParams()) -> IcpResult:
+    """Align source points (n, 2) to the reference cloud starting from ``initial_guess`` (3,).
+
+    Gauss-Newton on robust (Huber) point-to-line or point-to-point residuals,
+    with nearest-neighbour association through the reference kd-tree.
+    Raises DegenerateMatch when fewer than ``params.min_inliers`` pairs remain.
+    """
+    source = np.asarray(source, dtype=float)
+    x = np.array(initial_guess, dtype=float)
+    converged = False
+    it = 0
+    for it in range(1, params.max_iterations + 1):
+        gate = _gate_schedule(params, it - 1)
+        # Associate
+        R = rotation(x[2])
+        q = source @ R.T + x[:2]
+        dist, idx = reference.tree.query(q, k=1, distance_upper_bound=gate)
+        ok = np.isfinite(dist)
+        if params.metric is IcpMetric.point_to_line:
+            ok &= reference.planar[np.minimum(idx, reference.size - 1)]
+        if ok.sum() < params.min_inliers:
+            raise DegenerateMatch(f"only {int(ok.sum())} correspondences within {gate:.2f} m")
+        src, tgt_idx = source[ok], idx[ok]
+        # Linearise
+        J, r = _residuals(src, q[ok], reference, tgt_idx, x[2], params.metric)
+        w = _huber_weights(r, params.huber_m)
+        # Solve the weighted normal equations
+        Jw = J * w[:, None]
+        H = Jw.T @ J
+        g = Jw.T @ r
+        try:
+            step = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
+        except np.linalg.LinAlgError:
+            raise DegenerateMatch("singular normal equations") from None
+        x = x + step
+        x[2] = float(wrap_angle(x[2]))
+        if np.hypot(step[0], step[1]) < params.tolerance_m and abs(step[2]) < params.tolerance_rad and gate <= params.min_correspondence_m * 1.0001:
+            converged = True
+            break
+    return _finish(source, reference, x, params, it, converged)
+
+
+def _residuals(src, q, reference, tgt_idx, theta, metric):
+    """Residuals and their Jacobians w.r.t. (tx, ty, theta)."""
+    c, s = np.cos(theta), np.sin(theta)
+    dq = np.column_stack([-s * src[:, 0] - c * src[:, 1], c * src[:, 0] - s * src[:, 1]])  # dR/dθ q
+    diff = q - reference.points[tgt_idx]
+    if metric is IcpMetric.point_to_line:
+        n = reference.normals[tgt_idx]
+        r = np.einsum("ij,ij->i", n, diff)
+        J = np.column_stack([n[:, 0], n[:, 1], np.einsum("ij,ij->i", n, dq)])
+        return J, r
+    # point-to-point: two residual rows per pair, stacked
+    r = diff.reshape(-1)
+    J = np.zeros((src.shape[0] * 2, 3))
+    J[0::2, 0] = 1.0
+    J[1::2, 1] = 1.0
+    J[0::2, 2] = dq[:, 0]
+    J[1::2, 2] = dq[:, 1]
+    return J, r
+
+
+def _huber_weights(r: np.ndarray, k: float) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+
+
+def _finish(source, reference, x, params, iterations, converged) -> IcpResult:
+    """Final association at the tightest gate; quality figures and Censi covariance."""
+    R = rotation(x[2])
+    q = source @ R.T + x[:2]
+    gate = params.min_correspondence_m
+    dist, idx = reference.tree.query(q, k=1, distance_upper_bound=gate)
+    ok = np.isfinite(dist)
+    if params.metric is IcpMetric.point_to_line:
+        ok &= reference.planar[np.minimum(idx, reference.size - 1)]
+    n_in = int(ok.sum())
+    if n_in < params.min_inliers:
+        raise DegenerateMatch(f"only {n_in} inliers after convergence")
+    src, tgt_idx = source[ok], idx[ok]
+    J, r = _residuals(src, q[ok], reference, tgt_idx, x[2], params.metric)
+    info, degenerate = censi_information(J, src, reference, tgt_idx, x[2], params)
+    cov = _safe_inverse(info)
+    per_pair = r.reshape(n_in, -1)
+    sq = (per_pair ** 2).sum(axis=1)
+    return IcpResult(
+        pose=x.copy(),
+        covariance=cov,
+        information=info,
+        rmse_m=float(np.sqrt(sq.mean())),
+        quality=float(sq.mean()),
+        inlier_ratio=n_in / max(1, source.shape[0]),
+        inliers=n_in,
+        iterations=iterations,
+        converged=converged,
+        degenerate=degenerate,
+    )
+
+
+def censi_information(J, src, reference, tgt_idx, theta, params: IcpParams):
+    """Information (3, 3) of the ICP estimate, closed form (seed 000 eq. 14, Censi 2007).
+
+    cov(x) = H^-1 (d2I/dZdX) cov(Z) (d2I/dZdX)^T H^-1 with I = sum r_i^2 and Z
+    the ranges of source and reference points, each with sigma ``range_sigma_m``.
+    Dropping the residual-times-curvature term (r ~ 0 at the optimum),
+    d2I/dXdz_i = 2 J_i^T dr_i/dz_i, so cov = H^-1 (4 sum a_i^2 s^2 J_i^T J_i) H^-1
+    with a_i^2 the squared sensitivity of r_i to the two ranges involved.
+    Returned as information H M^-1 H, which stays finite along a corridor.
+    """
+    sigma2 = params.range_sigma_m ** 2
+    R = rotation(theta)
+    u_src = src / np.maximum(np.linalg.norm(src, axis=1, keepdims=True), 1e-9)      # source beam directions
+    ref_pts = reference.points[tgt_idx]
+    if params.metric is IcpMetric.point_to_line:
+        n = reference.normals[tgt_idx]
+        a2 = np.einsum("ij,ij->i", n, u_src @ R.T) ** 2 + 1.0  # source range + reference point noise along n
+        A = J * np.sqrt(a2)[:, None]
+    else:
+        A = J * np.sqrt(2.0)
+    del ref_pts
+    H = 2.0 * J.T @ J
+    M = 4.0 * sigma2 * (A.T @ A)
+    Minv = _safe_inverse(M)
+    info = H @ Minv @ H
+    info = 0.5 * (info + info.T)
+    evals = np.linalg.eigvalsh(H)
+    degenerate = bool(evals[0] <= params.degenerate_ratio * max(evals[-1], 1e-12))
+    return info, degenerate
+
+
+def _safe_inverse(m: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric PSD matrix, with near-null directions given a huge variance."""
+    evals, evecs = np.linalg.eigh(0.5 * (m + m.T))
+    floor = max(evals[-1], 1e-12) * 1e-9
+    inv = 1.0 / np.maximum(evals, floor)
+    return (evecs * inv) @ evecs.T
+
+
+def recover_from_local_minimum(source, reference, result: IcpResult, params: IcpParams,
+                               quality_threshold_m2: float, offset_m: float, offset_rad: float):
+    """Seed 003 §III: when the quality is poor, restart ICP from perturbed guesses, keep the best.
+
+    Perturbs x and y by ±offset_m (eqs. 20-21) and theta by ±offset_rad, and
+    returns the candidate with the lowest quality index weighted by its inlier share.
+    """
+    if result.quality <= quality_threshold_m2:
+        return result
+    best = result
+    base = result.pose
+    for d in ((offset_m, 0, 0), (-offset_m, 0, 0), (0, offset_m, 0), (0, -offset_m, 0),
+              (0, 0, offset_rad), (0, 0, -offset_rad)):
+        try:
+            cand = match(source, reference, base + np.asarray(d), params)
+        except DegenerateMatch:
+            continue
+        if _score(cand) < _score(best):
+            best = cand
+    return best
+
+
+def _score(r: IcpResult) -> float:
+    """Lower is better: mean squared residual, penalised by the unmatched share."""
+    return r.quality / max(r.inlier_ratio, 1e-3) ** 2

@@ -1,0 +1,157 @@
+"""The pose-graph backend: iSAM2 fed only new factors, plus a batch re-optimisation.
+
+Keyframe ``i`` is the GTSAM variable ``X(i)``. Relative-pose factors are
+GTSAM's C++ ``BetweenFactorPose2``; their covariance is in the Pose2 tangent
+space at the measurement (end frame), as GTSAM defines it.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from graph.errors import GraphError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FactorRecord:
+    """What was added, kept for export and for batch re-optimisation."""
+
+    i: int
+    j: int
+    measurement: np.ndarray     # (3,) pose of j in i
+    information: np.ndarray     # (3, 3) tangent space at the measurement
+    kind: str
+    robust: bool
+
+
+def gaussian_from_information(information: np.ndarray) -> gtsam.noiseModel.Base:
+    info = 0.5 * (information + information.T)
+    return gtsam.noiseModel.Gaussian.Information(info)
+
+
+class PoseGraph:
+    """Incremental 2D pose graph over keyframes."""
+
+    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1,
+                 cauchy_scale: float = 1.0):
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(relinearize_threshold)
+        params.relinearizeSkip = relinearize_skip
+        self._params = params
+        self._isam = gtsam.ISAM2(params)
+        self._new_factors = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self._all_factors = gtsam.NonlinearFactorGraph()
+        self._records: list[FactorRecord] = []
+        self._prior: tuple[np.ndarray, np.ndarray] | None = None
+        self._n = 0
+        self._cauchy_scale = cauchy_scale
+        self._estimate = gtsam.Values()
+        self.updates = 0
+        self.batch_optimisations = 0
+        self.optimise_s = 0.0
+        self.last_update_ms = 0.0
+
+    @property
+    def size(self) -> int:
+        return self._n
+
+    @property
+    def records(self) -> tuple[FactorRecord, ...]:
+        return tuple(self._records)
+
+    def add_first(self, pose, sigmas=(1e-3, 1e-3, 1e-4)) -> int:
+        """The first keyframe, anchored by a prior (x m, y m, theta rad sigmas)."""
+        if self._n:
+            raise GraphError("the graph already has a first pose")
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, float))
+        p = gtsam.Pose2(*map(float, pose))
+        f = gtsam.PriorFactorPose2(X(0), p, noise)
+        self._new_factors.add(f)
+        self._all_factors.add(f)
+        self._new_values.insert(X(0), p)
+        self._prior = (np.asarray(pose, float), np.asarray(sigmas, float))
+        self._n = 1
+        return 0
+
+    def add_next(self, initial_pose) -> int:
+        """A new keyframe variable with its initial estimate; returns its index."""
+        i = self._n
+        self._new_values.insert(X(i), gtsam.Pose2(*map(float, initial_pose)))
+        self._n += 1
+        return i
+
+    def add_between(self, i: int, j: int, measurement, information, kind: str, robust: bool = False) -> None:
+        """Relative pose of j in i with its information (tangent space at the measurement)."""
+        info = np.asarray(information, float)
+        noise = gaussian_from_information(info)
+        if robust:
+            noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Cauchy.Create(self._cauchy_scale), noise)
+        f = gtsam.BetweenFactorPose2(X(i), X(j), gtsam.Pose2(*map(float, measurement)), noise)
+        self._new_factors.add(f)
+        self._all_factors.add(f)
+        self._records.append(FactorRecord(i, j, np.asarray(measurement, float), info, kind, robust))
+
+    def update(self, extra_iterations: int = 0) -> None:
+        """Hand iSAM2 the new factors and values only, then clear them."""
+        t0 = time.perf_counter()
+        self._isam.update(self._new_factors, self._new_values)
+        for _ in range(extra_iterations):
+            self._isam.update()
+        self._new_factors = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self._estimate = self._isam.calculateEstimate()
+        dt = time.perf_counter() - t0
+        self.updates += 1
+        self.optimise_s += dt
+        self.last_update_ms = 1e3 * dt
+
+    def reoptimise_batch(self) -> None:
+        """Levenberg-Marquardt over the whole graph from the current estimate, then restart iSAM2 on it.
+
+        Used when a loop closure lands: iSAM2's incremental relinearisation can
+        lag behind a large correction.
+        """
+        if self._new_factors.size():
+            self.update()
+        t0 = time.perf_counter()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(50)
+        result = gtsam.LevenbergMarquardtOptimizer(self._all_factors, self._estimate, params).optimize()
+        self._isam = gtsam.ISAM2(self._params)
+        self._isam.update(self._all_factors, result)
+        self._estimate = self._isam.calculateEstimate()
+        self.batch_optimisations += 1
+        self.optimise_s += time.perf_counter() - t0
+
+    def pose(self, i: int) -> np.ndarray:
+        p = self._estimate.atPose2(X(i))
+        return np.array([p.x(), p.y(), p.theta()])
+
+    def poses(self) -> np.ndarray:
+        """(n, 3) current estimate of every keyframe, in index order."""
+        if self._n == 0:
+            return np.zeros((0, 3))
+        arr = gtsam.utilities.extractPose2(self._estimate)   # rows in key order
+        return np.asarray(arr, float).reshape(-1, 3)
+
+    def marginal_covariance(self, i: int) -> np.ndarray:
+        return np.asarray(self._isam.marginalCovariance(X(i)))
+
+    def marginal_covariances(self) -> np.ndarray:
+        """(n, 3, 3) marginal covariances of every keyframe (tangent space), from the full graph."""
+        if self._n == 0:
+            return np.zeros((0, 3, 3))
+        marginals = gtsam.Marginals(self._all_factors, self._estimate)
+        return np.stack([np.asarray(marginals.marginalCovariance(X(i))) for i in range(self._n)])
+
+    def error(self) -> float:
+        return float(self._all_factors.error(self._estimate))

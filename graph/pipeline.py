@@ -1,0 +1,275 @@
+"""The session pipeline: measurements in stamp order -> factors -> iSAM2 -> snapshots.
+
+Deterministic by construction: the same sequence of ``add_odometry`` /
+``add_scan`` calls gives the same estimate, whatever the batching, so the
+server can rebuild a session by replaying its measurement log.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from frontends.errors import DegenerateMatch
+from frontends.fusion import covariance_intersection
+from frontends.icp import IcpParams, IcpResult, build_reference, match, recover_from_local_minimum
+from frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covariance, start_to_end_frame
+from frontends.pose2d import between, compose, transform_points
+from frontends.scan import LaserScan, voxel_downsample
+from graph.backend import PoseGraph
+from graph.config import FusionMode, SessionConfig
+from graph.errors import OutOfOrder
+from graph.snapshot import Edge, Snapshot
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Keyframe:
+    node: int
+    scan_index: int
+    stamp: float
+    odom: np.ndarray            # odom2base at the stamp
+    points_base: np.ndarray     # (m, 2) matching points, base frame
+    points_laser: np.ndarray    # (m, 2) all returned beams, laser frame (for maps)
+    odom_cov: np.ndarray | None = None
+
+
+@dataclass
+class _Counters:
+    odometry_received: int = 0
+    scans_received: int = 0
+    scans_processed: int = 0
+    scans_without_odometry: int = 0
+    matches_ok: int = 0
+    matches_failed: int = 0
+    matches_recovered: int = 0
+    degenerate_matches: int = 0
+    timings_s: dict = field(default_factory=lambda: {"scan_matching": 0.0, "fusion": 0.0, "optimisation": 0.0})
+
+
+def _inverse_psd(cov: np.ndarray) -> np.ndarray:
+    evals, evecs = np.linalg.eigh(0.5 * (cov + cov.T))
+    return (evecs / np.maximum(evals, 1e-12)) @ evecs.T
+
+
+class SlamPipeline:
+    """One session's SLAM: odometry and scans in, an optimised trajectory out."""
+
+    def __init__(self, config: SessionConfig | None = None):
+        self.config = config or SessionConfig()
+        c = self.config
+        self._base2laser = np.array([c.base2laser.x, c.base2laser.y, c.base2laser.theta])
+        self._noise = AlphaNoise(**c.odometry_noise.model_dump())
+        sm = c.scan_matching
+        self._icp = IcpParams(
+            max_iterations=sm.max_iterations,
+            max_correspondence_m=sm.max_correspondence_m,
+            min_correspondence_m=sm.min_correspondence_m,
+            range_sigma_m=sm.range_sigma_m,
+        )
+        self._odom = OdometryBuffer()
+        self._pending: deque[LaserScan] = deque()
+        self._graph = PoseGraph()
+        self._keyframes: list[_Keyframe] = []
+        self._scan_stamps: list[float] = []
+        self._scan_kf: list[int] = []            # keyframe node each processed scan hangs from
+        self._scan_rel: list[np.ndarray] = []    # pose of the scan in its keyframe
+        self._reference = None                   # submap in the last keyframe's frame
+        self._last_scan_stamp = -np.inf
+        self._version = 0
+        self.counters = _Counters()
+
+    # ------------------------------------------------------------------ input
+    def add_odometry(self, stamp: float, pose, covariance=None) -> None:
+        """odom2base (3,) at ``stamp``; covariance (3, 3) over x, y, theta or None."""
+        latest = self._odom.latest_stamp
+        if latest is not None and stamp <= latest:
+            raise OutOfOrder(f"odometry stamp {stamp} is not after {latest}")
+        self._odom.add(stamp, pose, covariance)
+        self.counters.odometry_received += 1
+        self._drain()
+
+    def add_scan(self, scan: LaserScan) -> None:
+        """A laser scan; processed once odometry covers its stamp."""
+        newest = self._pending[-1].stamp if self._pending else self._last_scan_stamp
+        if scan.stamp <= newest:
+            raise OutOfOrder(f"scan stamp {scan.stamp} is not after {newest}")
+        self._pending.append(scan)
+        self.counters.scans_received += 1
+        self._drain()
+
+    def _drain(self) -> None:
+        wait = self.config.max_odometry_wait_s
+        while self._pending:
+            scan = self._pending[0]
+            if self._odom.covers(scan.stamp):
+                self._pending.popleft()
+                self._process(scan, *self._odom.interpolate(scan.stamp))
+            elif self._pending[-1].stamp - scan.stamp >= wait:
+                # odometry is not coming for this stamp: hold the last known pose
+                self._pending.popleft()
+                self.counters.scans_without_odometry += 1
+                if len(self._odom):
+                    self._process(scan, *self._odom.interpolate(scan.stamp))
+                else:
+                    self._process(scan, np.zeros(3), None)
+            else:
+                break
+
+    # ------------------------------------------------------------- processing
+    def _process(self, scan: LaserScan, odom: np.ndarray, odom_cov) -> None:
+        self._last_scan_stamp = scan.stamp
+        sm = self.config.scan_matching
+        points_laser = scan.points(max_range_m=self.config.map.max_range_m)
+        r = np.hypot(points_laser[:, 0], points_laser[:, 1])
+        match_laser = points_laser[(r <= sm.max_range_m) & (r >= sm.min_range_m)]
+        points_base = voxel_downsample(transform_points(self._base2laser, match_laser), sm.voxel_m)
+        scan_index = len(self._scan_stamps)
+        self._scan_stamps.append(scan.stamp)
+        self.counters.scans_processed += 1
+        self._odom.prune(scan.stamp)
+
+        if not self._keyframes:
+            node = self._graph.add_first(odom)
+            self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, points_base, points_laser)
+            self._scan_kf.append(node)
+            self._scan_rel.append(np.zeros(3))
+            self._graph.update()
+            self._rebuild_reference()
+            return
+
+        last = self._keyframes[-1]
+        # Odometry increment from the last keyframe, with its covariance
+        delta_odom, cov_odom = increment_with_covariance(last.odom, last.odom_cov, odom, odom_cov, self._noise)
+        delta, cov, kind = self._estimate_increment(points_base, delta_odom, cov_odom)
+
+        if self._is_keyframe(delta, scan.stamp - last.stamp):
+            kf_pose = self._graph.pose(last.node)
+            node = self._graph.add_next(compose(kf_pose, delta))
+            self._graph.add_between(last.node, node, delta, _inverse_psd(start_to_end_frame(delta, cov)), kind)
+            t0 = time.perf_counter()
+            self._graph.update()
+            self.counters.timings_s["optimisation"] += time.perf_counter() - t0
+            self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, points_base, points_laser)
+            self._scan_kf.append(node)
+            self._scan_rel.append(np.zeros(3))
+            self._rebuild_reference()
+        else:
+            self._scan_kf.append(last.node)
+            self._scan_rel.append(delta)
+
+    def _estimate_increment(self, points_base, delta_odom, cov_odom):
+        """Increment from the last keyframe: odometry, scan matching, or their CI fusion."""
+        mode = self.config.fusion
+        if mode is FusionMode.odometry or self._reference is None or points_base.shape[0] < self._icp.min_inliers:
+            return delta_odom, cov_odom, "odometry"
+        t0 = time.perf_counter()
+        result = self._match(points_base, delta_odom)
+        self.counters.timings_s["scan_matching"] += time.perf_counter() - t0
+        if result is None:
+            return delta_odom, cov_odom, "odometry"
+        if mode is FusionMode.icp:
+            return result.pose, result.covariance, "scan"
+        # CI fusion, seed 000 eqs. (3)-(4)
+        t0 = time.perf_counter()
+        fused = covariance_intersection(delta_odom, _inverse_psd(cov_odom), result.pose, result.information)
+        self.counters.timings_s["fusion"] += time.perf_counter() - t0
+        return fused.mean, fused.covariance, "fused"
+
+    def _match(self, points_base, guess) -> IcpResult | None:
+        sm = self.config.scan_matching
+        try:
+            result = match(points_base, self._reference, guess, self._icp)
+            better = recover_from_local_minimum(
+                points_base, self._reference, result, self._icp,
+                quality_threshold_m2=(0.5 * sm.min_correspondence_m) ** 2,
+                offset_m=0.5 * sm.max_correspondence_m, offset_rad=0.1)
+            if better is not result:
+                self.counters.matches_recovered += 1
+            result = better
+        except DegenerateMatch as exc:
+            log.debug("scan match failed: %s", exc)
+            self.counters.matches_failed += 1
+            return None
+        if result.inlier_ratio < sm.min_inlier_ratio:
+            self.counters.matches_failed += 1
+            return None
+        if result.degenerate:
+            self.counters.degenerate_matches += 1
+        self.counters.matches_ok += 1
+        return result
+
+    def _is_keyframe(self, delta, dt: float) -> bool:
+        k = self.config.keyframes
+        if dt < k.min_interval_s:
+            return False
+        return bool(np.hypot(delta[0], delta[1]) >= k.min_distance_m or abs(delta[2]) >= k.min_rotation_rad)
+
+    def _add_keyframe(self, node, scan_index, stamp, odom, odom_cov, points_base, points_laser) -> None:
+        cov = None if odom_cov is None else np.asarray(odom_cov, float)
+        self._keyframes.append(_Keyframe(node, scan_index, stamp, np.asarray(odom, float), points_base, points_laser, cov))
+
+    def _rebuild_reference(self) -> None:
+        """Local map of the recent keyframes, in the newest keyframe's frame."""
+        recent = self._keyframes[-self.config.scan_matching.submap_keyframes:]
+        anchor = self._graph.pose(recent[-1].node)
+        clouds = [transform_points(between(anchor, self._graph.pose(kf.node)), kf.points_base) for kf in recent]
+        cloud = voxel_downsample(np.vstack(clouds), 0.5 * self.config.scan_matching.voxel_m)
+        self._reference = build_reference(cloud) if cloud.shape[0] >= self._icp.min_inliers else None
+
+    # ----------------------------------------------------------------- output
+    def status(self) -> dict:
+        c = self.counters
+        g = self._graph
+        return {
+            "odometry_received": c.odometry_received,
+            "scans_received": c.scans_received,
+            "scans_processed": c.scans_processed,
+            "scans_pending": len(self._pending),
+            "scans_without_odometry": c.scans_without_odometry,
+            "keyframes": len(self._keyframes),
+            "last_stamp": self._scan_stamps[-1] if self._scan_stamps else None,
+            "scan_matching": {
+                "ok": c.matches_ok, "failed": c.matches_failed,
+                "recovered": c.matches_recovered, "degenerate": c.degenerate_matches,
+            },
+            "optimiser": {
+                "factors": len(g.records) + (1 if g.size else 0),
+                "updates": g.updates,
+                "batch_optimisations": g.batch_optimisations,
+                "last_update_ms": round(g.last_update_ms, 3),
+                "total_s": round(g.optimise_s, 4),
+            },
+            "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
+        }
+
+    def snapshot(self, with_covariance: bool = False) -> Snapshot:
+        """The current estimate: one pose per processed scan, keyframe scans for maps."""
+        self._version += 1
+        if not self._scan_stamps:
+            s = Snapshot.empty(self._base2laser)
+            return Snapshot(**{**s.__dict__, "version": self._version, "status": self.status()})
+        kf_poses = self._graph.poses()
+        anchors = kf_poses[np.asarray(self._scan_kf)]
+        poses = compose(anchors, np.asarray(self._scan_rel))
+        covs = None
+        if with_covariance:
+            kf_covs = self._graph.marginal_covariances()
+            covs = kf_covs[np.asarray(self._scan_kf)]
+        records = self._graph.records
+        edges = tuple(Edge(r.i, r.j, r.measurement, r.information, r.kind) for r in records)
+        return Snapshot(
+            version=self._version,
+            stamps=np.asarray(self._scan_stamps),
+            poses=poses,
+            covariances=covs,
+            keyframe_index=np.asarray([kf.scan_index for kf in self._keyframes], dtype=int),
+            keyframe_points=tuple(kf.points_laser for kf in self._keyframes),
+            base2laser=self._base2laser.copy(),
+            edges=edges,
+            status=self.status(),
+        )
