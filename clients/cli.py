@@ -1,0 +1,151 @@
+"""The ``cairn`` command: ``cairn serve`` and ``cairn replay`` (later ``evaluate``, ``bench``).
+
+Each subcommand is a pure function (``serve``, ``replay``) plus a thin adapter
+that turns parsed flags into its arguments and prints the outcome.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from clients.carmen import read_carmen_log
+from clients.client import CairnClient
+from clients.replay import DEFAULT_FLUSH_TIMEOUT_S, ReplayResult, replay_log
+from frontends.errors import CairnError
+
+
+class UsageError(CairnError):
+    """A command-line value cannot be used as given."""
+
+
+# -- commands ------------------------------------------------------------------
+
+def serve(host: str | None = None, port: int | None = None, data_dir: str | Path | None = None) -> None:
+    """Run the HTTP service until interrupted; unset values come from ``CAIRN_*`` settings."""
+    # Imported here so the client side never pulls in the server at import time
+    from server.main import serve as run_server
+    from server.settings import get_settings
+
+    settings = get_settings()
+    run_server(host=host if host is not None else settings.host,
+               port=port if port is not None else settings.port,
+               data_dir=Path(data_dir) if data_dir is not None else settings.data_dir)
+
+
+def replay(log_path: str | Path, url: str, session: str | None = None,
+           tum_path: str | Path | None = None, map_path: str | Path | None = None,
+           max_range_m: float | None = None, batch_size: int = 20,
+           config: dict[str, Any] | None = None, quiet: bool = False,
+           api_key: str | None = None, flush_timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S,
+           warn: Callable[[str], None] = lambda msg: None) -> ReplayResult:
+    """Replay a CARMEN log into a new session at ``url``; write TUM / PNG when paths are given."""
+    carmen = read_carmen_log(log_path, max_range_m=max_range_m)
+    if not len(carmen):
+        raise UsageError(f"{log_path}: no FLASER scans in the log")
+    if not carmen.stamps_increasing:
+        # Same rewrite as ../shared/bench/noisy_odometry.py, so its reference TUM still lines up
+        warn(f"{log_path}: stamps are not strictly increasing; replaying them as t0 + i s")
+        carmen = carmen.with_steady_clock()
+    with CairnClient(url, api_key=api_key) as client:
+        return replay_log(client, carmen, session or default_session_name(log_path), config=config,
+                          batch_size=batch_size, progress=not quiet, tum_path=tum_path,
+                          map_path=map_path, flush_timeout_s=flush_timeout_s)
+
+
+def default_session_name(log_path: str | Path) -> str:
+    """``intel-corrected`` for ``.../intel-corrected.log.gz``."""
+    name = Path(log_path).name
+    for suffix in (".gz", ".log", ".clf", ".txt"):
+        name = name.removesuffix(suffix)
+    return name or "replay"
+
+
+def parse_config(text: str | None) -> dict[str, Any] | None:
+    """A session config from inline JSON (``{"fusion": "icp"}``) or a path to a JSON file."""
+    if text is None:
+        return None
+    source = "--config"
+    if not text.lstrip().startswith("{"):
+        path = Path(text)
+        if not path.is_file():
+            raise UsageError(f"--config: neither inline JSON nor a readable file: {text!r}")
+        text, source = path.read_text(), str(path)
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise UsageError(f"{source}: not valid JSON ({e})") from None
+    if not isinstance(config, dict):
+        raise UsageError(f"{source}: a session config is a JSON object, got {type(config).__name__}")
+    return config
+
+
+# -- adapters ------------------------------------------------------------------
+
+def _serve_command(args: argparse.Namespace) -> int:
+    serve(host=args.host, port=args.port, data_dir=args.data_dir)
+    return 0
+
+
+def _replay_command(args: argparse.Namespace) -> int:
+    def warn(msg: str) -> None:
+        print(f"cairn replay: {msg}", file=sys.stderr)
+
+    result = replay(args.log, args.url, session=args.session, tum_path=args.tum, map_path=args.map,
+                    max_range_m=args.max_range, batch_size=args.batch_size,
+                    config=parse_config(args.config), quiet=args.quiet, api_key=args.api_key,
+                    flush_timeout_s=args.flush_timeout, warn=warn)
+    print(result.summary())
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cairn", description="Factor-graph 2D laser SLAM served over HTTP.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = commands.add_parser("serve", help="run the HTTP service (defaults from CAIRN_* variables)")
+    p.add_argument("--host", default=None, help="interface to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    p.add_argument("--data-dir", default=None, help="where the SQLite store lives (default ./cairn-data)")
+    p.set_defaults(run=_serve_command)
+
+    p = commands.add_parser("replay", help="replay a CARMEN log through a running service")
+    p.add_argument("log", help="CARMEN log, plain or .gz (FLASER lines)")
+    p.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
+    p.add_argument("--session", default=None, help="session name (default: the log's file name)")
+    p.add_argument("--tum", default=None, metavar="OUT.tum", help="write the trajectory here (TUM)")
+    p.add_argument("--map", default=None, metavar="OUT.png", help="write the occupancy map here (PNG)")
+    p.add_argument("--max-range", type=float, default=None, metavar="M",
+                   help="ranges at or above it are 'no return', m (default: the log's largest)")
+    p.add_argument("--batch-size", type=_positive_int, default=20, metavar="N", help="scans per batch")
+    p.add_argument("--config", default=None, metavar="JSON_OR_PATH", help="session config, JSON or file")
+    p.add_argument("--api-key", default=None, help="API key, if the service requires one")
+    p.add_argument("--flush-timeout", type=float, default=DEFAULT_FLUSH_TIMEOUT_S, metavar="S",
+                   help="longest wait for processing after the last batch, s")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_replay_command)
+    return parser
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (CairnError, OSError) as e:
+        print(f"cairn {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

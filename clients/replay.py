@@ -1,0 +1,145 @@
+"""Replay a CARMEN log through a running Cairn service, as a robot would stream it.
+
+Each batch holds consecutive scans, each with the odometry pose at its stamp.
+Batch ids are deterministic (``{session}-{index:06d}``), so re-sending after a
+server restart or a lost reply is safe: the server applies each batch once.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Mapping
+
+from clients.carmen import CarmenLog, CarmenScan
+from clients.client import CairnClient, FlushTimedOut
+from clients.progress import ProgressBar
+from frontends.errors import CairnError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_FLUSH_TIMEOUT_S = 1800.0
+# One flush request waits at most this long; replay asks again until done
+_FLUSH_POLL_S = 60.0
+
+
+class ReplayError(CairnError):
+    """A log cannot be replayed as given, or the service did not finish processing it."""
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """What a replay sent and how long it took (wall clock, s)."""
+
+    session_id: str
+    session_name: str
+    scans_sent: int
+    batches: int
+    duplicates: int
+    post_s: float
+    flush_s: float
+    wall_s: float
+    tum_path: Path | None = None
+    map_path: Path | None = None
+    status: dict = field(default_factory=dict, repr=False)  # the session status after the flush
+
+    @property
+    def scans_per_s(self) -> float:
+        """Scans sent and processed per second of wall time."""
+        return self.scans_sent / self.wall_s if self.wall_s > 0 else float("inf")
+
+    def summary(self) -> str:
+        return (f"replayed {self.scans_sent} scans in {self.batches} batches, "
+                f"{self.wall_s:.1f} s wall ({self.scans_per_s:.1f} scans/s; "
+                f"post {self.post_s:.1f} s, processing tail {self.flush_s:.1f} s), "
+                f"session {self.session_id}")
+
+
+def batch_id(session_name: str, index: int) -> str:
+    """Deterministic id of batch ``index`` of a replay."""
+    return f"{session_name}-{index:06d}"
+
+
+def scan_message(scan: CarmenScan, carmen: CarmenLog) -> dict[str, Any]:
+    """A scan as the API's sensor_msgs/LaserScan-like entry (SI units, rad)."""
+    return {
+        "stamp": scan.stamp,
+        "angle_min": scan.angle_min,
+        "angle_increment": scan.angle_increment,
+        "range_min": carmen.range_min_m,
+        "range_max": carmen.max_range_m,
+        "ranges": scan.ranges.tolist(),
+    }
+
+
+def odometry_message(scan: CarmenScan) -> dict[str, Any]:
+    """The odom2base pose the robot reported at the scan's stamp."""
+    x, y, theta = (float(v) for v in scan.odom)
+    return {"stamp": scan.stamp, "x": x, "y": y, "theta": theta}
+
+
+def replay_log(client: CairnClient, carmen: CarmenLog, session_name: str,
+               config: Mapping[str, Any] | None = None, batch_size: int = 20,
+               progress: bool = True, progress_stream: IO[str] | None = None,
+               tum_path: str | Path | None = None, map_path: str | Path | None = None,
+               flush_timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S,
+               session_id: str | None = None) -> ReplayResult:
+    """Create a session (or resume ``session_id``), stream the log, wait until processed.
+
+    Writes the TUM trajectory to ``tum_path`` and the map PNG to ``map_path`` when given.
+    """
+    if batch_size < 1:
+        raise ReplayError(f"batch_size must be at least 1, got {batch_size}")
+    if not carmen.stamps_increasing:
+        raise ReplayError("the log's stamps are not strictly increasing; "
+                          "replay log.with_steady_clock() instead")
+    t0 = time.monotonic()
+    if session_id is None:
+        session_id = client.create_session(session_name, dict(config) if config is not None else None)["id"]
+    log.info("replaying %d scans into session %s", len(carmen), session_id)
+
+    # Stream the scans in batches of consecutive stamps
+    scans, batches, duplicates = carmen.scans, 0, 0
+    with ProgressBar(len(scans), "scans", stream=progress_stream, quiet=not progress) as bar:
+        for index, start in enumerate(range(0, len(scans), batch_size)):
+            chunk = scans[start:start + batch_size]
+            ack = client.post_batch(session_id, batch_id(session_name, index),
+                                    odometry=[odometry_message(s) for s in chunk],
+                                    scans=[scan_message(s, carmen) for s in chunk])
+            batches += 1
+            duplicates += bool(ack.get("duplicate"))
+            bar.update(start + len(chunk))
+    post_s = time.monotonic() - t0
+
+    # Wait for the worker to process everything accepted
+    status = wait_for_processing(client, session_id, flush_timeout_s).get("status") or {}
+    if status.get("errors"):
+        log.warning("session %s: the pipeline reported %s errors, last: %s",
+                    session_id, status["errors"], status.get("last_error"))
+    wall_s = time.monotonic() - t0
+
+    if tum_path is not None:
+        tum_path = Path(tum_path)
+        tum_path.write_text(client.trajectory(session_id, format="tum"))
+    if map_path is not None:
+        map_path = Path(map_path)
+        map_path.write_bytes(client.map_png(session_id))
+    return ReplayResult(session_id=session_id, session_name=session_name, scans_sent=len(scans),
+                        batches=batches, duplicates=duplicates, post_s=post_s,
+                        flush_s=wall_s - post_s, wall_s=wall_s, tum_path=tum_path, map_path=map_path,
+                        status=status)
+
+
+def wait_for_processing(client: CairnClient, session_id: str,
+                        timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S) -> dict:
+    """Flush repeatedly until the service has processed everything accepted; the flush reply."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        remaining = deadline - time.monotonic()
+        try:
+            return client.flush(session_id, timeout_s=max(min(_FLUSH_POLL_S, remaining), 0.1))
+        except FlushTimedOut as e:
+            if time.monotonic() >= deadline:
+                raise ReplayError(f"session {session_id} not processed after {timeout_s:.0f} s: {e}") from e
+            log.info("session %s still processing; flushing again", session_id)
