@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from frontends.pose2d import wrap_angle
 
@@ -43,21 +42,16 @@ def covariance_intersection(a, info_a, b, info_b, criterion: CiCriterion = CiCri
     a, b = np.asarray(a, float), np.asarray(b, float)
     ia, ib = np.asarray(info_a, float), np.asarray(info_b, float)
 
-    def cost(w: float) -> float:
-        izz = w * ia + (1.0 - w) * ib
-        evals = np.linalg.eigvalsh(izz)
-        if evals[0] <= 1e-12 * max(evals[-1], 1e-300):
-            return np.inf
-        if criterion is CiCriterion.trace:
-            return float(np.sum(1.0 / evals))          # trace(Pzz)
-        return float(-np.sum(np.log(evals)))           # log det(Pzz)
-
-    res = minimize_scalar(cost, bounds=(0.0, 1.0), method="bounded", options={"xatol": 1e-4})
-    w = float(res.x)
-    # the ends of the interval are not probed by the bounded search
-    for end in (0.0, 1.0):
-        if cost(end) < cost(w):
-            w = end
+    # Evaluate the criterion on a grid of w at once, then refine by a parabola
+    grid = np.linspace(0.0, 1.0, 41)
+    costs = _criterion(grid, ia, ib, criterion)
+    k = int(np.argmin(costs))
+    w = float(grid[k])
+    if 0 < k < grid.size - 1 and np.all(np.isfinite(costs[k - 1:k + 2])):
+        c0, c1, c2 = costs[k - 1:k + 2]
+        denom = c0 - 2.0 * c1 + c2
+        if denom > 0:
+            w = float(np.clip(w + 0.5 * (grid[1] - grid[0]) * (c0 - c2) / denom, grid[k - 1], grid[k + 1]))
     izz = w * ia + (1.0 - w) * ib
     pzz = np.linalg.inv(izz)
     d = a - b
@@ -65,3 +59,13 @@ def covariance_intersection(a, info_a, b, info_b, criterion: CiCriterion = CiCri
     z = b + pzz @ (w * ia @ d)          # eq. (4) written about b
     z[2] = float(wrap_angle(z[2]))
     return FusedEstimate(mean=z, covariance=0.5 * (pzz + pzz.T), information=izz, omega=w)
+
+
+def _criterion(ws: np.ndarray, ia: np.ndarray, ib: np.ndarray, criterion: CiCriterion) -> np.ndarray:
+    """trace(Pzz) or log det(Pzz) for each w in ``ws``; inf where Izz is singular."""
+    izz = ws[:, None, None] * ia + (1.0 - ws)[:, None, None] * ib
+    evals = np.linalg.eigvalsh(izz)
+    bad = evals[:, 0] <= 1e-12 * np.maximum(evals[:, -1], 1e-300)
+    evals = np.maximum(evals, 1e-300)
+    out = np.sum(1.0 / evals, axis=1) if criterion is CiCriterion.trace else -np.sum(np.log(evals), axis=1)
+    return np.where(bad, np.inf, out)

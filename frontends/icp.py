@@ -54,15 +54,21 @@ def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float
     valid = np.isfinite(dist)
     idx = np.where(valid, idx, np.arange(m)[:, None])
     nb = points[idx]                                         # (m, k, 2)
-    w = valid.astype(float)[..., None]
-    count = np.maximum(w.sum(axis=1), 1.0)                   # (m, 1)
-    mean = (nb * w).sum(axis=1) / count
-    d = (nb - mean[:, None, :]) * w
-    cov = np.einsum("mki,mkj->mij", d, d) / count[..., None]
-    evals, evecs = np.linalg.eigh(cov)                       # ascending
-    normals = evecs[:, :, 0]
+    w = valid.astype(float)
+    count = np.maximum(w.sum(axis=1), 1.0)                   # (m,)
+    mean = (nb * w[..., None]).sum(axis=1) / count[:, None]
+    d = (nb - mean[:, None, :]) * w[..., None]
+    # 2x2 scatter per point, eigen-decomposed in closed form
+    sxx = (d[..., 0] ** 2).sum(axis=1) / count
+    syy = (d[..., 1] ** 2).sum(axis=1) / count
+    sxy = (d[..., 0] * d[..., 1]).sum(axis=1) / count
+    half_tr = 0.5 * (sxx + syy)
+    root = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy ** 2, 0.0))
+    lam_min, lam_max = half_tr - root, half_tr + root
+    phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)            # direction of the largest spread
+    normals = np.column_stack([-np.sin(phi), np.cos(phi)])
     # line-like when the spread across is small against the spread along
-    planar = (count[:, 0] >= 3) & (evals[:, 0] <= 0.1 * np.maximum(evals[:, 1], 1e-12))
+    planar = (count >= 3) & (lam_min <= 0.1 * np.maximum(lam_max, 1e-12))
     return ReferenceCloud(points, normals, planar, tree)
 
 

@@ -58,5 +58,7 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     if points.shape[0] == 0 or voxel_m <= 0:
         return points
     cells = np.floor(points / voxel_m).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True)
+    cells -= cells.min(axis=0)
+    keys = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
+    _, first = np.unique(keys, return_index=True)
     return points[np.sort(first)]

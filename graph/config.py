@@ -53,13 +53,35 @@ class ScanMatching(_Strict):
     min_correspondence_m: float = Field(0.1, gt=0, description="association gate the schedule shrinks to")
     range_sigma_m: float = Field(0.02, gt=0, description="laser range noise, for the ICP covariance")
     submap_keyframes: int = Field(12, ge=1, le=200, description="recent keyframes in the local map")
-    min_inlier_ratio: float = Field(0.3, ge=0, le=1, description="below it a match is rejected")
+    min_inlier_ratio: float = Field(0.15, ge=0, le=1, description="below it a match is rejected")
+    max_rmse_m: float = Field(0.08, gt=0, description="above it a match is rejected")
+    covariance_inflation: float = Field(
+        25.0, ge=1,
+        description="variance factor on Censi's covariance: neighbouring beams' errors are correlated, "
+                    "so the independent-noise closed form is optimistic",
+    )
 
 
 class Keyframes(_Strict):
     min_distance_m: float = Field(0.25, ge=0)
     min_rotation_rad: float = Field(0.25, ge=0)
     min_interval_s: float = Field(0.0, ge=0)
+
+
+class LoopClosure(_Strict):
+    enabled: bool = True
+    min_path_m: float = Field(6.0, gt=0, description="only keyframes at least this far back along the path")
+    search_radius_m: float = Field(3.0, gt=0, description="candidate keyframes within this of the estimate")
+    local_map_keyframes: int = Field(5, ge=0, description="keyframes each side of the candidate in its local map")
+    min_inlier_ratio: float = Field(0.4, ge=0, le=1)
+    max_rmse_m: float = Field(0.05, gt=0)
+    min_window_m: float = Field(0.3, gt=0, description="smallest correlative search half-width")
+    max_window_m: float = Field(2.0, gt=0)
+    max_window_rad: float = Field(0.35, gt=0)
+    consistency_m: float = Field(0.3, gt=0, description="two loops agree when their cycle closes within this")
+    consistency_rad: float = Field(0.08, gt=0)
+    gate_chi2: float = Field(16.3, gt=0, description="Mahalanobis gate for a loop agreeing with the estimate")
+    cauchy_scale: float = Field(1.0, gt=0, description="robust kernel width, in sigmas")
 
 
 class MapConfig(_Strict):
@@ -79,6 +101,7 @@ class SessionConfig(_Strict):
     fusion: FusionMode = FusionMode.ci
     scan_matching: ScanMatching = Field(default_factory=ScanMatching)
     keyframes: Keyframes = Field(default_factory=Keyframes)
+    loop_closure: LoopClosure = Field(default_factory=LoopClosure)
     map: MapConfig = Field(default_factory=MapConfig)
     max_odometry_wait_s: float = Field(
         1.0, ge=0,

@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 MARGIN_CELLS = 5            # unknown border around everything observed
 EMPTY_HALF_SIZE_CELLS = 10  # half side of the grid built from no observation
-MAX_CELLS = 200_000_000     # refuse grids larger than this (800 MB of float32)
+MAX_CELLS = 200_000_000     # refuse larger grids (800 MB of float32); keeps int32 indices safe
 
 
 class OccupancyError(GraphError):
@@ -177,7 +177,7 @@ def _trace_scan(origin_cr, ends_cr, hit, width: int, steps: np.ndarray):
 
     origin_cr (2,) and ends_cr (m, 2): continuous (col, row) cell coordinates, float32
     hit       (m,) bool: the beam returned (its end cell is occupied, else free)
-    Returns free (n,) and hit (h,) int64 linear indices (row * width + col), duplicates
+    Returns free (n,) and hit (h,) int32 linear indices (row * width + col), duplicates
     allowed, and the (possibly grown) cache of step numbers 0, 1, 2, ...
     """
     delta = ends_cr - origin_cr
@@ -195,12 +195,12 @@ def _trace_scan(origin_cr, ends_cr, hit, width: int, steps: np.ndarray):
     free_parts = []
     for lo_i, hi_i in _length_chunks(n_sorted):
         kk = k[: n_sorted[lo_i]]
-        col = (origin_cr[0] + step[lo_i:hi_i, 0:1] * kk).astype(np.int64)
-        row = (origin_cr[1] + step[lo_i:hi_i, 1:2] * kk).astype(np.int64)
-        lin = row * width + col
+        col = (origin_cr[0] + step[lo_i:hi_i, 0:1] * kk).astype(np.int32)
+        row = (origin_cr[1] + step[lo_i:hi_i, 1:2] * kk).astype(np.int32)
+        lin = row * np.int32(width) + col
         live = kk < n_sorted[lo_i:hi_i, None]
         free_parts.append(lin[live])
-    end_lin = ends_cr[:, 1].astype(np.int64) * width + ends_cr[:, 0].astype(np.int64)
+    end_lin = ends_cr[:, 1].astype(np.int32) * np.int32(width) + ends_cr[:, 0].astype(np.int32)
     free_parts.append(end_lin[~hit])  # no return within max range: the last cell is free too
     return np.concatenate(free_parts), end_lin[hit], steps
 

@@ -17,11 +17,12 @@ from frontends.errors import DegenerateMatch
 from frontends.fusion import covariance_intersection
 from frontends.icp import IcpParams, IcpResult, build_reference, match, recover_from_local_minimum
 from frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covariance, start_to_end_frame
-from frontends.pose2d import between, compose, transform_points
+from frontends.pose2d import between, compose, transform_points, wrap_angle
 from frontends.scan import LaserScan, voxel_downsample
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
+from graph.loops import LoopCloser
 from graph.snapshot import Edge, Snapshot
 
 log = logging.getLogger(__name__)
@@ -71,6 +72,9 @@ class SlamPipeline:
             min_correspondence_m=sm.min_correspondence_m,
             range_sigma_m=sm.range_sigma_m,
         )
+        self._loops = LoopCloser(c.loop_closure, self._icp, sm.covariance_inflation)
+        self._path_m: list[float] = []          # distance travelled to each keyframe
+        self._drift_var: list[np.ndarray] = []  # chain variance (m^2, rad^2) to each keyframe
         self._odom = OdometryBuffer()
         self._pending: deque[LaserScan] = deque()
         self._graph = PoseGraph()
@@ -136,6 +140,8 @@ class SlamPipeline:
         if not self._keyframes:
             node = self._graph.add_first(odom)
             self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, points_base, points_laser)
+            self._path_m.append(0.0)
+            self._drift_var.append(np.zeros(2))
             self._scan_kf.append(node)
             self._scan_rel.append(np.zeros(3))
             self._graph.update()
@@ -155,8 +161,12 @@ class SlamPipeline:
             self._graph.update()
             self.counters.timings_s["optimisation"] += time.perf_counter() - t0
             self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, points_base, points_laser)
+            self._path_m.append(self._path_m[-1] + float(np.hypot(delta[0], delta[1])))
+            self._drift_var.append(self._drift_var[-1] + np.array([cov[0, 0] + cov[1, 1], cov[2, 2]]))
             self._scan_kf.append(node)
             self._scan_rel.append(np.zeros(3))
+            if self.config.loop_closure.enabled and self.config.fusion is not FusionMode.odometry:
+                self._close_loops(node, points_base)
             self._rebuild_reference()
         else:
             self._scan_kf.append(last.node)
@@ -172,11 +182,13 @@ class SlamPipeline:
         self.counters.timings_s["scan_matching"] += time.perf_counter() - t0
         if result is None:
             return delta_odom, cov_odom, "odometry"
+        icp_cov = result.covariance * self.config.scan_matching.covariance_inflation
         if mode is FusionMode.icp:
-            return result.pose, result.covariance, "scan"
+            return result.pose, icp_cov, "scan"
         # CI fusion, seed 000 eqs. (3)-(4)
         t0 = time.perf_counter()
-        fused = covariance_intersection(delta_odom, _inverse_psd(cov_odom), result.pose, result.information)
+        icp_info = result.information / self.config.scan_matching.covariance_inflation
+        fused = covariance_intersection(delta_odom, _inverse_psd(cov_odom), result.pose, icp_info)
         self.counters.timings_s["fusion"] += time.perf_counter() - t0
         return fused.mean, fused.covariance, "fused"
 
@@ -195,13 +207,42 @@ class SlamPipeline:
             log.debug("scan match failed: %s", exc)
             self.counters.matches_failed += 1
             return None
-        if result.inlier_ratio < sm.min_inlier_ratio:
+        if result.inlier_ratio < sm.min_inlier_ratio or result.rmse_m > sm.max_rmse_m:
             self.counters.matches_failed += 1
             return None
         if result.degenerate:
             self.counters.degenerate_matches += 1
         self.counters.matches_ok += 1
         return result
+
+    def _close_loops(self, k: int, points_base: np.ndarray) -> None:
+        """Look for, verify and add loop closures ending at the new keyframe k."""
+        t0 = time.perf_counter()
+        poses = self._graph.poses()
+        path = np.asarray(self._path_m)
+        drift = np.asarray(self._drift_var)
+        j = self._loops.propose(k, poses, path, drift)
+        found = None
+        if j is not None:
+            found = self._loops.verify(j, k, poses, drift, [kf.points_base for kf in self._keyframes], points_base)
+        self.counters.timings_s["loop_search"] = self.counters.timings_s.get("loop_search", 0.0) + time.perf_counter() - t0
+        if found is None:
+            return
+        loops = self._loops.gate(found, poses, drift)
+        if not loops:
+            return
+        t0 = time.perf_counter()
+        big = False
+        for m in loops:
+            info = _inverse_psd(start_to_end_frame(m.measurement, m.covariance))
+            self._graph.add_between(m.j, m.k, m.measurement, info, "loop", robust=True)
+            err = m.measurement - m.guess
+            big |= bool(np.hypot(err[0], err[1]) > 0.25 or abs(wrap_angle(err[2])) > 0.05)
+        if big:
+            self._graph.reoptimise_batch()
+        else:
+            self._graph.update(extra_iterations=2)
+        self.counters.timings_s["optimisation"] += time.perf_counter() - t0
 
     def _is_keyframe(self, delta, dt: float) -> bool:
         k = self.config.keyframes
@@ -244,6 +285,7 @@ class SlamPipeline:
                 "last_update_ms": round(g.last_update_ms, 3),
                 "total_s": round(g.optimise_s, 4),
             },
+            "loop_closures": dict(self._loops.counters.__dict__),
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
         }
 

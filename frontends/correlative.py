@@ -1,0 +1,104 @@
+"""Correlative scan matching: exhaustive search of a pose window on a likelihood grid.
+
+Used where ICP's basin is too small -- verifying loop closures after a long
+drift. The reference points are rasterised into a grid whose cells hold
+``exp(-d^2 / 2 sigma^2)`` of the distance d to the nearest reference point;
+a candidate pose scores the mean likelihood under the transformed source
+points. The search is coarse-to-fine: a max-pooled coarse grid picks the
+best few (theta, x, y) cells, the fine grid refines them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt, maximum_filter
+
+from frontends.pose2d import rotation
+
+
+@dataclass(frozen=True)
+class LikelihoodGrid:
+    values: np.ndarray      # (H, W) float32 in [0, 1], row = y
+    origin_xy: np.ndarray   # (2,) position of cell (0, 0)'s corner, m
+    resolution_m: float
+
+    def lookup(self, cells: np.ndarray) -> np.ndarray:
+        """Likelihood at integer cells (..., 2) as (col, row); 0 outside."""
+        h, w = self.values.shape
+        cx, cy = cells[..., 0], cells[..., 1]
+        inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+        out = np.zeros(cells.shape[:-1], dtype=np.float32)
+        out[inside] = self.values[cy[inside], cx[inside]]
+        return out
+
+
+def build_likelihood_grid(points: np.ndarray, resolution_m: float = 0.05, sigma_m: float = 0.1,
+                          margin_m: float = 2.0) -> LikelihoodGrid:
+    """Likelihood field of reference points (m, 2), m."""
+    lo = points.min(axis=0) - margin_m
+    hi = points.max(axis=0) + margin_m
+    shape = np.ceil((hi - lo) / resolution_m).astype(int) + 1
+    occ = np.ones((shape[1], shape[0]), dtype=bool)
+    cells = np.floor((points - lo) / resolution_m).astype(int)
+    occ[cells[:, 1], cells[:, 0]] = False
+    dist_m = distance_transform_edt(occ) * resolution_m
+    values = np.exp(-0.5 * (dist_m / sigma_m) ** 2).astype(np.float32)
+    return LikelihoodGrid(values, lo, resolution_m)
+
+
+@dataclass(frozen=True)
+class CorrelativeResult:
+    pose: np.ndarray   # (3,) best ref2src
+    score: float       # mean likelihood of the source points at the best pose, in [0, 1]
+    runner_up: float   # best score at a pose away from the best (ambiguity)
+
+
+def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, window_theta_rad: float,
+           step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4) -> CorrelativeResult:
+    """Best pose of source points (n, 2) within guess ± window, on the grid's lattice."""
+    guess = np.asarray(guess, float)
+    res = grid.resolution_m
+    thetas = guess[2] + np.arange(-window_theta_rad, window_theta_rad + 1e-9, step_theta_rad)
+    half = int(np.ceil(window_xy_m / res))
+    # Coarse grid: max-pooled likelihood so no fine optimum is missed
+    coarse = maximum_filter(grid.values, size=coarse_factor, mode="constant")
+    offs_c = np.arange(-half, half + 1, coarse_factor)
+    ox, oy = np.meshgrid(offs_c, offs_c, indexing="xy")
+    offsets = np.stack([ox.ravel(), oy.ravel()], axis=1)                # (K, 2) cells
+    coarse_grid = LikelihoodGrid(coarse, grid.origin_xy, res)
+    best = []
+    for th in thetas:
+        base = _cells(source, th, guess[:2], grid)                        # (n, 2)
+        scores = coarse_grid.lookup(base[None, :, :] + offsets[:, None, :]).mean(axis=1)
+        k = int(np.argmax(scores))
+        best.append((float(scores[k]), th, offsets[k]))
+    best.sort(key=lambda b: -b[0])
+    # Fine search around the best few coarse cells
+    r = coarse_factor // 2
+    fo = np.arange(-r, r + 1)
+    fx, fy = np.meshgrid(fo, fo, indexing="xy")
+    fine_offsets = np.stack([fx.ravel(), fy.ravel()], axis=1)
+    results = []
+    for _, th, off in best[:4]:
+        for dth in (-0.5 * step_theta_rad, 0.0, 0.5 * step_theta_rad):
+            base = _cells(source, th + dth, guess[:2], grid)
+            cand = off[None, :] + fine_offsets
+            scores = grid.lookup(base[None, :, :] + cand[:, None, :]).mean(axis=1)
+            k = int(np.argmax(scores))
+            xy = guess[:2] + cand[k] * res
+            results.append((float(scores[k]), np.array([xy[0], xy[1], th + dth])))
+    results.sort(key=lambda r_: -r_[0])
+    top_score, top_pose = results[0]
+    # Ambiguity: the best refined candidate clearly away from the winner
+    runner = 0.0
+    for s_, p_ in results[1:]:
+        if np.hypot(*(p_[:2] - top_pose[:2])) > 0.3 or abs(p_[2] - top_pose[2]) > np.radians(5):
+            runner = s_
+            break
+    return CorrelativeResult(top_pose, top_score, runner)
+
+
+def _cells(source: np.ndarray, theta: float, t: np.ndarray, grid: LikelihoodGrid) -> np.ndarray:
+    p = source @ rotation(theta).T + t
+    return np.floor((p - grid.origin_xy) / grid.resolution_m).astype(np.int64)

@@ -1,0 +1,162 @@
+"""Loop closures: candidates from the estimate and its uncertainty, verified by scan matching.
+
+A candidate pairs the newest keyframe k with an old keyframe j that is far
+back along the path but near in the current estimate. Verification matches
+k's scan against j's local map (its neighbouring keyframes, in j's frame):
+a correlative search over a window sized by the relative uncertainty, then
+point-to-line ICP with seed 003's recovery. A verified match that agrees
+with the estimate (Mahalanobis gate) is added at once with a Cauchy kernel;
+one that does not waits until a second loop confirms it (the cycle through
+both closes), so a single wrong match cannot bend the map.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from frontends.correlative import build_likelihood_grid, search
+from frontends.errors import DegenerateMatch
+from frontends.icp import IcpParams, IcpResult, build_reference, match, recover_from_local_minimum
+from frontends.pose2d import between, compose, invert, transform_points, wrap_angle
+from frontends.scan import voxel_downsample
+from graph.config import LoopClosure
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoopMatch:
+    j: int                    # old keyframe
+    k: int                    # new keyframe
+    measurement: np.ndarray   # (3,) pose of k in j
+    covariance: np.ndarray    # (3, 3) in j's frame, (x, y, theta)
+    guess: np.ndarray         # (3,) what the estimate said before
+    icp: IcpResult
+
+
+@dataclass
+class LoopCounters:
+    candidates: int = 0
+    verified: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    pending: int = 0
+
+
+class LoopCloser:
+    """Finds, verifies and gates loop closures for a growing keyframe set."""
+
+    def __init__(self, cfg: LoopClosure, icp: IcpParams, covariance_inflation: float):
+        self.cfg = cfg
+        self.icp = icp
+        self.inflation = covariance_inflation
+        self.counters = LoopCounters()
+        self._pending: list[LoopMatch] = []
+        self._last: LoopMatch | None = None
+
+    def propose(self, k: int, poses: np.ndarray, path_m: np.ndarray, drift_var: np.ndarray) -> int | None:
+        """The old keyframe most worth checking against keyframe k, or None.
+
+        poses (n, 3) keyframe estimates; path_m (n,) distance travelled to each;
+        drift_var (n, 2) accumulated chain variance (m^2, rad^2).
+        """
+        eligible = np.flatnonzero(path_m[: k + 1] <= path_m[k] - self.cfg.min_path_m)
+        if eligible.size == 0:
+            return None
+        d = np.hypot(*(poses[eligible, :2] - poses[k, :2]).T)
+        sig_xy, _ = self._relative_sigma(eligible, k, drift_var, d)
+        radius = np.minimum(self.cfg.search_radius_m + 2.0 * sig_xy, 2.0 * self.cfg.search_radius_m)
+        near = d <= radius
+        if not near.any():
+            return None
+        self.counters.candidates += 1
+        return int(eligible[near][np.argmin(d[near])])
+
+    def _relative_sigma(self, j, k: int, drift_var: np.ndarray, dist_m):
+        """Relative (sigma_xy m, sigma_theta rad) of k w.r.t. j: along the chain, or via the last loop."""
+        j = np.atleast_1d(j)
+        dv = np.abs(drift_var[k] - drift_var[j])                     # (m, 2)
+        if self._last is not None:
+            lj, lk = self._last.j, self._last.k
+            via = np.abs(drift_var[k] - drift_var[lk]) + np.abs(drift_var[j] - drift_var[lj]) + 1e-4
+            dv = np.minimum(dv, via)
+        var_xy = dv[:, 0] + dv[:, 1] * (np.asarray(dist_m) + 1.0) ** 2
+        return np.sqrt(var_xy), np.sqrt(dv[:, 1])
+
+    def verify(self, j: int, k: int, poses: np.ndarray, drift_var: np.ndarray,
+               points_base: list, source: np.ndarray) -> LoopMatch | None:
+        """Match keyframe k's points against j's local map; None when the match is not convincing."""
+        cfg = self.cfg
+        lo, hi = max(0, j - cfg.local_map_keyframes), min(len(points_base), j + cfg.local_map_keyframes + 1)
+        hi = min(hi, k - 1)
+        clouds = [transform_points(between(poses[j], poses[i]), points_base[i]) for i in range(lo, hi)]
+        if not clouds:
+            return None
+        ref_pts = voxel_downsample(np.vstack(clouds), 0.025)
+        if ref_pts.shape[0] < 3 * self.icp.min_inliers:
+            return None
+        guess = between(poses[j], poses[k])
+        d = float(np.hypot(guess[0], guess[1]))
+        sig_xy, sig_th = (float(v[0]) for v in self._relative_sigma(j, k, drift_var, d))
+        win_xy = float(np.clip(3.0 * sig_xy, cfg.min_window_m, cfg.max_window_m))
+        win_th = float(np.clip(3.0 * sig_th, np.radians(3.0), cfg.max_window_rad))
+        start = guess
+        if win_xy > cfg.min_window_m or win_th > np.radians(3.0):
+            grid = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=win_xy + 1.0)
+            corr = search(source, grid, guess, win_xy, win_th)
+            if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
+                self.counters.rejected += 1
+                return None
+            start = corr.pose
+        reference = build_reference(ref_pts)
+        try:
+            res = match(source, reference, start, self.icp)
+            res = recover_from_local_minimum(source, reference, res, self.icp,
+                                             quality_threshold_m2=(0.5 * cfg.max_rmse_m) ** 2,
+                                             offset_m=0.25, offset_rad=0.1)
+        except DegenerateMatch:
+            self.counters.rejected += 1
+            return None
+        if res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate:
+            self.counters.rejected += 1
+            return None
+        self.counters.verified += 1
+        cov = res.covariance * self.inflation
+        return LoopMatch(j, k, res.pose, cov, guess, res)
+
+    def gate(self, m: LoopMatch, poses: np.ndarray, drift_var: np.ndarray) -> list[LoopMatch]:
+        """The loops to add now: ``m`` if it agrees with the estimate, or a confirmed pending pair."""
+        d = float(np.hypot(m.guess[0], m.guess[1]))
+        sig_xy, sig_th = (float(v[0]) for v in self._relative_sigma(m.j, m.k, drift_var, d))
+        err = m.measurement - m.guess
+        err[2] = float(wrap_angle(err[2]))
+        prior = np.diag([sig_xy ** 2, sig_xy ** 2, sig_th ** 2]) + m.covariance
+        maha = float(err @ np.linalg.solve(prior, err))
+        if maha <= self.cfg.gate_chi2:
+            return self._accept([m])
+        # Large correction: wait for a second loop whose cycle with this one closes
+        for p in reversed(self._pending):
+            if self._consistent(p, m, poses):
+                self._pending.remove(p)
+                return self._accept([p, m])
+        self._pending.append(m)
+        self._pending = self._pending[-10:]
+        self.counters.pending = len(self._pending)
+        return []
+
+    def _consistent(self, a: LoopMatch, b: LoopMatch, poses: np.ndarray) -> bool:
+        """Cycle j_a -> k_a -> k_b -> j_b -> j_a through both loops and two short chains."""
+        if a.k == b.k:
+            return False
+        cycle = compose(compose(compose(a.measurement, between(poses[a.k], poses[b.k])), invert(b.measurement)),
+                        between(poses[b.j], poses[a.j]))
+        return bool(np.hypot(cycle[0], cycle[1]) <= self.cfg.consistency_m
+                    and abs(cycle[2]) <= self.cfg.consistency_rad)
+
+    def _accept(self, loops: list[LoopMatch]) -> list[LoopMatch]:
+        self.counters.accepted += len(loops)
+        self._last = loops[-1]
+        self.counters.pending = len(self._pending)
+        return loops
