@@ -139,7 +139,7 @@ def read_pgm(file: PathOrFile | bytes) -> np.ndarray:
     if magic == b"P2":
         values = np.array(data[pos:].split()[: w * h], dtype=np.int64)
     else:
-        dtype = np.dtype(">u2") if maxval > 255 else np.uint8
+        dtype = np.dtype(">u2" if maxval > 255 else "u1")
         body = data[pos + 1: pos + 1 + w * h * dtype.itemsize]   # one whitespace byte after maxval
         values = np.frombuffer(body, dtype=dtype)
     if values.size != w * h:
