@@ -1,0 +1,63 @@
+"""Domain errors of the HTTP service; ``server.problems`` maps each to a problem body."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from frontends.errors import CairnError
+
+
+@dataclass(frozen=True)
+class FieldError:
+    """One offending field: a human-readable path (``scans[3].ranges[17]``) and why."""
+
+    field: str
+    reason: str
+
+
+class ServiceError(CairnError):
+    """Base of the errors the service reports to a client. ``status`` is the HTTP status."""
+
+    status: int = 400
+    title: str = "Bad request"
+    slug: str = "bad-request"
+
+    def __init__(self, detail: str, errors: list[FieldError] | None = None):
+        super().__init__(detail)
+        self.detail = detail
+        self.errors = list(errors or [])
+
+
+class UnknownSession(ServiceError):
+    status, title, slug = 404, "Unknown session", "unknown-session"
+
+    def __init__(self, session_id: str):
+        super().__init__(f"no session with id {session_id!r}")
+        self.session_id = session_id
+
+
+class BatchConflict(ServiceError):
+    """The batch_id was already accepted with different content."""
+
+    status, title, slug = 409, "Batch id reused with different content", "batch-conflict"
+
+
+class InvalidBatch(ServiceError):
+    """The batch is well-formed JSON but breaks a rule (limits, ordering across batches)."""
+
+    status, title, slug = 422, "Invalid batch", "invalid-batch"
+
+
+class StaleStamp(InvalidBatch):
+    """A stamp is not newer than the last one accepted for its stream in this session."""
+
+    title, slug = "Stamp not newer than the session's last accepted stamp", "stale-stamp"
+
+
+class LimitExceeded(ServiceError):
+    """A request is over a documented size limit (see server.settings.Settings)."""
+
+    status, title, slug = 413, "Request over a size limit", "limit-exceeded"
+
+
+class FlushTimeout(ServiceError):
+    status, title, slug = 504, "Flush timed out", "flush-timeout"

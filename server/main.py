@@ -1,0 +1,31 @@
+"""Run the service: ``serve()`` for the ``cairn serve`` command, ``main()`` for ``python -m server``."""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from server.settings import Settings
+
+
+def serve(host: str | None = None, port: int | None = None, data_dir: str | Path | None = None,
+          log_level: str | None = None) -> None:
+    """Run uvicorn until interrupted. Arguments left None come from CAIRN_* variables or defaults."""
+    import uvicorn
+
+    from server.app import create_app
+
+    given = {"host": host, "port": port, "data_dir": data_dir, "log_level": log_level}
+    settings = Settings(**{k: v for k, v in given.items() if v is not None})
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m server", description="Run the Cairn SLAM service.")
+    parser.add_argument("--host", help="interface to listen on (default 127.0.0.1, or CAIRN_HOST)")
+    parser.add_argument("--port", type=int, help="TCP port (default 8000, or CAIRN_PORT)")
+    parser.add_argument("--data-dir", help="directory of the SQLite store (default ./cairn-data, or CAIRN_DATA_DIR)")
+    parser.add_argument("--log-level", help="debug | info | warning | error (default info)")
+    args = parser.parse_args(argv)
+    serve(args.host, args.port, args.data_dir, args.log_level)

@@ -1,0 +1,40 @@
+"""/v1/sessions/{id}/batches and /flush: durable appends, and waiting for processing."""
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, status
+
+from server.deps import ManagerDep, SettingsDep
+from server.errors import FlushTimeout, InvalidBatch
+from server.routes import problem_responses
+from server.schemas import BatchAccepted, BatchIn, FlushResult, SessionStatus, check_batch_limits
+
+router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["batches"])
+
+
+@router.post("/batches", status_code=status.HTTP_202_ACCEPTED, response_model=BatchAccepted,
+             responses=problem_responses(404, 409, 413, 422))
+def post_batch(session_id: str, batch: BatchIn, manager: ManagerDep, settings: SettingsDep) -> BatchAccepted:
+    """Append a batch; the reply is sent only after it is durably stored. Processing is asynchronous."""
+    manager.worker(session_id)  # 404 before any other complaint
+    check_batch_limits(batch, settings)
+    if errors := batch.field_errors():
+        raise InvalidBatch("the batch breaks a rule the schema cannot express", errors)
+    result = manager.append(session_id, batch)
+    return BatchAccepted(batch_id=batch.batch_id, seq=result.seq, duplicate=result.duplicate,
+                         odometry=result.odometry, scans=result.scans)
+
+
+@router.post("/flush", response_model=FlushResult, responses=problem_responses(404, 504))
+def flush(session_id: str, manager: ManagerDep, settings: SettingsDep,
+          timeout_s: Annotated[float | None, Query(gt=0, description="s; default and cap: CAIRN_FLUSH_TIMEOUT_S")] = None,
+          ) -> FlushResult:
+    """Return once every batch accepted before this call is processed and its snapshot published."""
+    worker = manager.worker(session_id)
+    timeout_s = min(timeout_s or settings.flush_timeout_s, settings.flush_timeout_s)
+    if not worker.flush(timeout_s):
+        raise FlushTimeout(f"not everything accepted was processed within {timeout_s} s "
+                           f"(state {worker.status()['state']}); try again")
+    record = manager.get(session_id)
+    return FlushResult(processed_seq=worker.published.seq, status=SessionStatus(**manager.status(record)))

@@ -1,0 +1,57 @@
+"""/v1/sessions/{id}/map.png|pgm|yaml and graph.g2o, rendered from the last published snapshot."""
+from __future__ import annotations
+
+import io
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
+from fastapi.responses import PlainTextResponse
+
+from graph.config import MapConfig, SessionConfig
+from server.deps import ManagerDep, ProductsDep
+from server.products import MEDIA_TYPES, MapFormat
+from server.routes import problem_responses
+
+router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["products"])
+
+Resolution = Annotated[float | None, Query(gt=0.005, le=2.0, description="m/cell; default: the session's map.resolution_m")]
+
+
+def _map(session_id: str, manager, products, resolution: float | None, fmt: MapFormat) -> Response:
+    worker = manager.worker(session_id)
+    cfg: MapConfig = SessionConfig.model_validate(manager.get(session_id).config).map
+    product = products.render(session_id, worker.published, cfg, resolution or cfg.resolution_m, fmt)
+    return Response(product.body, media_type=MEDIA_TYPES[fmt], headers=product.headers())
+
+
+@router.get("/map.png", response_class=Response, responses={
+    **problem_responses(404, 422), 200: {"content": {"image/png": {}}}})
+def get_map_png(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
+    """Occupancy grid: free light, occupied dark, unknown grey. Origin and resolution in X-Map-* headers."""
+    return _map(session_id, manager, products, resolution, MapFormat.png)
+
+
+@router.get("/map.pgm", response_class=Response, responses={
+    **problem_responses(404, 422), 200: {"content": {"image/x-portable-graymap": {}}}})
+def get_map_pgm(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
+    """The ROS map_server image (pair it with map.yaml)."""
+    return _map(session_id, manager, products, resolution, MapFormat.pgm)
+
+
+@router.get("/map.yaml", response_class=Response, responses={
+    **problem_responses(404, 422), 200: {"content": {"application/yaml": {}}}})
+def get_map_yaml(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
+    """The ROS map_server metadata; ``image: map.pgm``."""
+    return _map(session_id, manager, products, resolution, MapFormat.yaml)
+
+
+@router.get("/graph.g2o", response_class=PlainTextResponse, responses={
+    **problem_responses(404), 200: {"content": {"text/plain": {}}}})
+def get_graph_g2o(session_id: str, manager: ManagerDep) -> PlainTextResponse:
+    """The keyframe pose graph: VERTEX_SE2 and EDGE_SE2 with information matrices."""
+    from graph.exports import write_g2o
+
+    snap = manager.worker(session_id).published.snapshot
+    out = io.StringIO()
+    write_g2o(out, snap.keyframe_poses, snap.edges)
+    return PlainTextResponse(out.getvalue())

@@ -1,0 +1,40 @@
+"""/v1/sessions: create, list, inspect, delete."""
+from __future__ import annotations
+
+from fastapi import APIRouter, Response, status
+
+from server.deps import ManagerDep
+from server.manager import SessionManager
+from server.routes import problem_responses
+from server.schemas import SessionCreate, SessionList, SessionPublic, SessionStatus
+from server.store import SessionRecord
+
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+
+
+def session_public(manager: SessionManager, record: SessionRecord) -> SessionPublic:
+    return SessionPublic(id=record.id, name=record.name, created=record.created, config=record.config,
+                         status=SessionStatus(**manager.status(record)))
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionPublic,
+             responses=problem_responses(422))
+def create_session(manager: ManagerDep, body: SessionCreate | None = None) -> SessionPublic:
+    body = body or SessionCreate()
+    return session_public(manager, manager.create(body.name, body.config))
+
+
+@router.get("", response_model=SessionList)
+def list_sessions(manager: ManagerDep) -> SessionList:
+    return SessionList(sessions=[session_public(manager, r) for r in manager.list()])
+
+
+@router.get("/{session_id}", response_model=SessionPublic, responses=problem_responses(404))
+def get_session(session_id: str, manager: ManagerDep) -> SessionPublic:
+    return session_public(manager, manager.get(session_id))
+
+
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, responses=problem_responses(404))
+def delete_session(session_id: str, manager: ManagerDep) -> Response:
+    manager.delete(session_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,226 @@
+"""Wire schemas: separate input (``*In``, ``*Create``) and output (``*Public``, ``*Out``) models.
+
+Units are SI, angles in radians, stamps in float seconds; frames per REP-103.
+NaN and infinity are refused everywhere. Limits that depend on the deployment
+(beams per scan, scans per batch, ...) are checked by :func:`check_batch_limits`
+against :class:`server.settings.Settings`.
+"""
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from graph.config import SessionConfig
+from server.errors import FieldError, LimitExceeded
+from server.settings import Settings
+
+# ROS pose covariance is 6x6 over (x, y, z, roll, pitch, yaw); the planar part is rows/cols 0, 1, 5.
+_ROS_PLANAR = (0, 1, 5)
+_PSD_TOLERANCE = 1e-9
+
+
+Range = Annotated[float, Field(ge=0, description="m")]
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+# -- sessions -----------------------------------------------------------------
+class SessionCreate(_In):
+    name: str | None = Field(None, max_length=200, description="free text; defaults to the id")
+    config: SessionConfig | None = Field(None, description="per-session options; defaults for every field")
+
+
+class SessionStatus(BaseModel):
+    """Counters of a session: what the store accepted and what the worker has processed."""
+
+    state: str = Field(description="idle | processing | failed | stopped")
+    batches_accepted: int
+    batches_processed: int
+    odometry_accepted: int
+    odometry_processed: int
+    scans_accepted: int
+    scans_processed: int = Field(description="scans handed to the pipeline")
+    scans_pending: int = Field(0, description="scans the pipeline holds, waiting for odometry")
+    keyframes: int = 0
+    last_odometry_stamp: float | None = None
+    last_scan_stamp: float | None = None
+    snapshot_version: int = 0
+    errors: int = Field(0, description="exceptions the pipeline raised (the worker kept going)")
+    last_error: str | None = None
+    pipeline: dict[str, Any] = Field(default_factory=dict, description="the pipeline's own counters and optimiser figures")
+
+
+class SessionPublic(BaseModel):
+    id: str
+    name: str
+    created: float = Field(description="unix time, s")
+    config: SessionConfig
+    status: SessionStatus | None = None
+
+
+class SessionList(BaseModel):
+    sessions: list[SessionPublic]
+
+
+# -- batches ------------------------------------------------------------------
+class OdometryIn(_In):
+    """The robot's cumulative base pose in its odom frame at ``stamp`` (as nav_msgs/Odometry gives it)."""
+
+    stamp: float = Field(ge=0, description="s")
+    x: float = Field(description="m, odom frame")
+    y: float = Field(description="m, odom frame")
+    theta: float = Field(description="rad, counter-clockwise")
+    covariance: list[float] | None = Field(
+        None,
+        description="9 numbers (3x3 row-major over x, y, theta; m², rad²) or 36 "
+                    "(ROS 6x6 pose covariance; the x, y, yaw rows and columns are taken); "
+                    "symmetric positive semi-definite. Absent: the session's odometry noise model.",
+    )
+
+    @field_validator("covariance")
+    @classmethod
+    def _covariance_is_psd(cls, value: list[float] | None) -> list[float] | None:
+        if value is None:
+            return None
+        cov = covariance_matrix(value)
+        if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
+            raise ValueError("must be symmetric")
+        scale = max(1.0, float(np.abs(cov).max()))
+        if np.linalg.eigvalsh(cov).min() < -_PSD_TOLERANCE * scale:
+            raise ValueError("must be positive semi-definite")
+        return value
+
+
+def covariance_matrix(values: list[float]) -> np.ndarray:
+    """(3, 3) covariance over (x, y, theta) from 9 or 36 wire numbers; ValueError otherwise."""
+    a = np.asarray(values, dtype=float)
+    if a.size == 9:
+        return a.reshape(3, 3)
+    if a.size == 36:
+        return a.reshape(6, 6)[np.ix_(_ROS_PLANAR, _ROS_PLANAR)]
+    raise ValueError(f"must have 9 (3x3) or 36 (ROS 6x6) numbers, got {a.size}")
+
+
+class ScanIn(_In):
+    """One sweep, sensor_msgs/LaserScan semantics: beam i at ``angle_min + i * angle_increment``.
+
+    A range below ``range_min`` or at/above ``range_max`` means "no return".
+    """
+
+    stamp: float = Field(ge=0, description="s")
+    angle_min: float = Field(description="rad, laser frame")
+    angle_increment: float = Field(description="rad between beams; non-zero")
+    range_min: float = Field(ge=0, description="m")
+    range_max: float = Field(gt=0, description="m")
+    ranges: list[Range] = Field(min_length=2, description="m, each >= 0")
+    intensities: list[float] | None = Field(None, description="same length as ranges if given")
+
+    @field_validator("angle_increment")
+    @classmethod
+    def _nonzero_increment(cls, value: float) -> float:
+        if value == 0:
+            raise ValueError("must not be zero")
+        return value
+
+    def field_errors(self, prefix: str) -> list[FieldError]:
+        """Cross-field rules the types cannot say; paths start with ``prefix`` (e.g. ``scans[3]``)."""
+        errors = []
+        if self.range_min >= self.range_max:
+            errors.append(FieldError(f"{prefix}.range_min",
+                                     f"{self.range_min!r} must be below range_max {self.range_max!r}"))
+        if self.intensities is not None and len(self.intensities) != len(self.ranges):
+            errors.append(FieldError(f"{prefix}.intensities",
+                                     f"{len(self.intensities)} values but ranges has {len(self.ranges)}"))
+        return errors
+
+
+class BatchIn(_In):
+    """Measurements to append to a session. Inside a batch each stream's stamps strictly increase,
+    and each stream's first stamp must be newer than the last one the session accepted."""
+
+    batch_id: str = Field(min_length=1, max_length=200, description="client-chosen; a retry with the same id is not applied twice")
+    odometry: list[OdometryIn] = Field(default_factory=list)
+    scans: list[ScanIn] = Field(default_factory=list)
+
+    def field_errors(self) -> list[FieldError]:
+        """Every rule the types cannot say: stamp order per stream, range limits, intensities length."""
+        errors = []
+        for stream in ("odometry", "scans"):
+            items = getattr(self, stream)
+            for k in range(1, len(items)):
+                if items[k].stamp <= items[k - 1].stamp:
+                    errors.append(FieldError(
+                        f"{stream}[{k}].stamp",
+                        f"{items[k].stamp!r} is not after {stream}[{k - 1}].stamp {items[k - 1].stamp!r};"
+                        " stamps must strictly increase within a stream"))
+        for i, scan in enumerate(self.scans):
+            errors.extend(scan.field_errors(f"scans[{i}]"))
+        return errors
+
+    def payload(self) -> dict[str, Any]:
+        """What the store keeps: the measurements, without the batch id."""
+        return self.model_dump(mode="json", include={"odometry", "scans"})
+
+
+def check_batch_limits(batch: BatchIn, settings: Settings) -> None:
+    """Raise LimitExceeded naming every field over a documented limit."""
+    errors = []
+    if len(batch.scans) > settings.max_scans_per_batch:
+        errors.append(FieldError("scans", f"{len(batch.scans)} scans, at most {settings.max_scans_per_batch} per batch"))
+    if len(batch.odometry) > settings.max_odometry_per_batch:
+        errors.append(FieldError(
+            "odometry", f"{len(batch.odometry)} messages, at most {settings.max_odometry_per_batch} per batch"))
+    for i, scan in enumerate(batch.scans):
+        if len(scan.ranges) > settings.max_beams_per_scan:
+            errors.append(FieldError(
+                f"scans[{i}].ranges", f"{len(scan.ranges)} beams, at most {settings.max_beams_per_scan} per scan"))
+    if errors:
+        raise LimitExceeded("the batch is over a documented size limit", errors)
+
+
+class BatchAccepted(BaseModel):
+    batch_id: str
+    seq: int = Field(description="position of the batch in the session's log, from 1")
+    duplicate: bool = Field(description="true: this batch_id had already been accepted; nothing was applied again")
+    odometry: int = Field(description="odometry messages accepted in this batch")
+    scans: int = Field(description="scans accepted in this batch")
+
+
+class FlushResult(BaseModel):
+    processed_seq: int = Field(description="every batch up to this seq is processed and published")
+    status: SessionStatus
+
+
+# -- products -----------------------------------------------------------------
+class TrajectoryPose(BaseModel):
+    stamp: float = Field(description="s")
+    x: float = Field(description="m, map frame")
+    y: float = Field(description="m, map frame")
+    theta: float = Field(description="rad")
+    covariance: list[float] | None = Field(None, description="3x3 row-major over x, y, theta when asked for and available")
+
+
+class TrajectoryOut(BaseModel):
+    session_id: str
+    frame: str = "map"
+    snapshot_version: int
+    covariance_available: bool
+    poses: list[TrajectoryPose]
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details, with the offending fields."""
+
+    class Error(BaseModel):
+        field: str = Field(description="human-readable path, e.g. scans[3].ranges[17]")
+        reason: str
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    errors: list[Error] = Field(default_factory=list)

@@ -1,0 +1,217 @@
+"""Per-session workers: each owns a SlamPipeline and feeds it the session's log in seq order.
+
+A worker wakes when the store accepts a batch, replays new batches from the
+store (odometry of a batch first, then its scans), and after each batch
+publishes an immutable :class:`Published` (snapshot + counters) by swapping one
+reference, so readers never wait for the optimiser. When it runs out of work
+it publishes once more with marginal covariances ("settled").
+
+Pipeline exceptions are logged, counted and shown in the status; the worker
+keeps going with the next measurement.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from frontends.scan import LaserScan
+from graph.config import SessionConfig
+from graph.snapshot import Snapshot
+from server.schemas import covariance_matrix
+from server.store import BatchRecord, Store
+
+log = logging.getLogger(__name__)
+
+PipelineFactory = Callable[[SessionConfig], Any]
+FETCH_BATCHES = 16  # batches read from the store per round trip
+
+
+def default_pipeline(config: SessionConfig):
+    """The real core pipeline (imported on first use: GTSAM is heavy)."""
+    from graph.pipeline import SlamPipeline
+
+    return SlamPipeline(config)
+
+
+@dataclass(frozen=True)
+class Published:
+    """What readers see: the estimate after batches 1..seq, and the worker's counters then."""
+
+    snapshot: Snapshot
+    seq: int = 0
+    settled: bool = True            # True: published while idle, covariances computed when possible
+    odometry_processed: int = 0
+    scans_processed: int = 0
+    pipeline_status: dict[str, Any] = field(default_factory=dict)
+
+
+class SessionWorker:
+    """The thread that owns one session's pipeline."""
+
+    def __init__(self, session_id: str, config: dict[str, Any], store: Store, accepted_seq: int,
+                 pipeline_factory: PipelineFactory = default_pipeline):
+        self.session_id = session_id
+        self._config = config
+        self._store = store
+        self._factory = pipeline_factory
+        self._cond = threading.Condition()
+        self._accepted_seq = accepted_seq
+        self._stopping = False
+        self._state = "starting"
+        self._errors = 0
+        self._last_error: str | None = None
+        self._odometry_processed = 0
+        self._scans_processed = 0
+        base2laser = config.get("base2laser", {})
+        self._published = Published(
+            Snapshot.empty((base2laser.get("x", 0.0), base2laser.get("y", 0.0), base2laser.get("theta", 0.0))))
+        self._thread = threading.Thread(target=self._run, name=f"cairn-session-{session_id}", daemon=True)
+
+    # -- control (any thread) --------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+    def notify_accepted(self, seq: int) -> None:
+        """Batch ``seq`` is durably in the store: wake up and process it."""
+        with self._cond:
+            if seq > self._accepted_seq:
+                self._accepted_seq = seq
+                self._cond.notify_all()
+
+    def flush(self, timeout_s: float) -> bool:
+        """Wait until every batch accepted before this call is processed and published.
+
+        If nothing newer arrived meanwhile, also wait for the settled (with
+        covariance) snapshot. False on timeout, or if the worker failed or stopped.
+        """
+        with self._cond:
+            target = self._accepted_seq
+
+            def done() -> bool:
+                pub = self._published
+                return (self._state in ("failed", "stopped") or
+                        (pub.seq >= target and (pub.settled or self._accepted_seq > pub.seq)))
+
+            self._cond.wait_for(done, timeout=timeout_s)
+            pub = self._published
+            return pub.seq >= target
+
+    # -- reading (any thread) -------------------------------------------------
+    @property
+    def published(self) -> Published:
+        """The latest publication; an atomic reference read."""
+        return self._published
+
+    def status(self) -> dict[str, Any]:
+        pub = self._published
+        with self._cond:
+            accepted, state = self._accepted_seq, self._state
+            errors, last_error = self._errors, self._last_error
+        if state not in ("failed", "stopped", "starting"):
+            state = "idle" if pub.seq >= accepted and pub.settled else "processing"
+        return {
+            "state": state,
+            "batches_processed": pub.seq,
+            "odometry_processed": pub.odometry_processed,
+            "scans_processed": pub.scans_processed,
+            "scans_pending": int(pub.pipeline_status.get("scans_pending", 0)),
+            "keyframes": int(pub.pipeline_status.get("keyframes", len(pub.snapshot.keyframe_index))),
+            "snapshot_version": pub.snapshot.version,
+            "errors": errors,
+            "last_error": last_error,
+            "pipeline": pub.pipeline_status,
+        }
+
+    # -- the worker thread ---------------------------------------------------
+    def _run(self) -> None:
+        try:
+            pipeline = self._factory(SessionConfig.model_validate(self._config))
+        except Exception as exc:  # a bad stored config must not take the service down
+            log.exception("session %s: cannot build its pipeline", self.session_id)
+            self._record_error(exc)
+            self._set_state("failed")
+            return
+        self._set_state("running")
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._stopping or self._accepted_seq > self._published.seq
+                                    or not self._published.settled)
+                if self._stopping:
+                    self._state = "stopped"
+                    self._cond.notify_all()
+                    return
+                behind = self._accepted_seq > self._published.seq
+            if behind:
+                batches = self._store.batches_after(self.session_id, self._published.seq, FETCH_BATCHES)
+                if not batches:  # session deleted under us; wait to be stopped
+                    with self._cond:
+                        self._cond.wait_for(lambda: self._stopping, timeout=1.0)
+                    continue
+                for batch in batches:
+                    self._apply(pipeline, batch)
+                    self._publish(pipeline, batch.seq, settled=False)
+                    if self._stopping:
+                        break
+            else:
+                self._publish(pipeline, self._published.seq, settled=True)
+
+    def _apply(self, pipeline, batch: BatchRecord) -> None:
+        """Hand one stored batch to the pipeline: its odometry first, then its scans."""
+        for odo in batch.payload.get("odometry", []):
+            self._odometry_processed += 1
+            cov = covariance_matrix(odo["covariance"]) if odo.get("covariance") is not None else None
+            self._guard(pipeline.add_odometry, odo["stamp"], np.array([odo["x"], odo["y"], odo["theta"]]), cov)
+        for s in batch.payload.get("scans", []):
+            self._scans_processed += 1
+            self._guard(lambda: pipeline.add_scan(LaserScan(
+                stamp=s["stamp"], angle_min=s["angle_min"], angle_increment=s["angle_increment"],
+                range_min=s["range_min"], range_max=s["range_max"], ranges=np.array(s["ranges"], float))))
+
+    def _publish(self, pipeline, seq: int, settled: bool) -> None:
+        t0 = time.perf_counter()
+        snapshot = self._guard(pipeline.snapshot, with_covariance=settled)
+        if snapshot is None and settled:  # covariance failed: publish the plain estimate
+            snapshot = self._guard(pipeline.snapshot, with_covariance=False)
+        if snapshot is None:
+            snapshot = self._published.snapshot
+        pipeline_status = self._guard(pipeline.status) or {}
+        if settled:
+            pipeline_status = {**pipeline_status, "covariance_s": round(time.perf_counter() - t0, 6)}
+        published = Published(snapshot, seq, settled, self._odometry_processed, self._scans_processed,
+                              pipeline_status)
+        with self._cond:
+            self._published = published  # the atomic swap readers rely on
+            self._cond.notify_all()
+
+    def _guard(self, call, *args, **kwargs):
+        """Run a pipeline call; log and count an exception instead of dying on it."""
+        try:
+            return call(*args, **kwargs)
+        except Exception as exc:
+            log.exception("session %s: pipeline call %s failed", self.session_id,
+                          getattr(call, "__name__", "add_scan"))
+            self._record_error(exc)
+            return None
+
+    def _record_error(self, exc: Exception) -> None:
+        with self._cond:
+            self._errors += 1
+            self._last_error = f"{type(exc).__name__}: {exc}"
+
+    def _set_state(self, state: str) -> None:
+        with self._cond:
+            self._state = state
+            self._cond.notify_all()
