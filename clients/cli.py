@@ -23,16 +23,13 @@ class UsageError(CairnError):
 
 # -- commands ------------------------------------------------------------------
 
-def serve(host: str | None = None, port: int | None = None, data_dir: str | Path | None = None) -> None:
-    """Run the HTTP service until interrupted; unset values come from ``CAIRN_*`` settings."""
+def serve(host: str | None = None, port: int | None = None, data_dir: str | Path | None = None,
+          log_level: str | None = None) -> None:
+    """Run the HTTP service until interrupted; values left None come from ``CAIRN_*`` settings."""
     # Imported here so the client side never pulls in the server at import time
     from server.main import serve as run_server
-    from server.settings import get_settings
 
-    settings = get_settings()
-    run_server(host=host if host is not None else settings.host,
-               port=port if port is not None else settings.port,
-               data_dir=Path(data_dir) if data_dir is not None else settings.data_dir)
+    run_server(host=host, port=port, data_dir=data_dir, log_level=log_level)
 
 
 def replay(log_path: str | Path, url: str, session: str | None = None,
@@ -85,7 +82,7 @@ def parse_config(text: str | None) -> dict[str, Any] | None:
 # -- adapters ------------------------------------------------------------------
 
 def _serve_command(args: argparse.Namespace) -> int:
-    serve(host=args.host, port=args.port, data_dir=args.data_dir)
+    serve(host=args.host, port=args.port, data_dir=args.data_dir, log_level=args.log_level)
     return 0
 
 
@@ -109,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=None, help="interface to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
     p.add_argument("--data-dir", default=None, help="where the SQLite store lives (default ./cairn-data)")
+    p.add_argument("--log-level", default=None, help="debug | info | warning | error (default info)")
     p.set_defaults(run=_serve_command)
 
     p = commands.add_parser("replay", help="replay a CARMEN log through a running service")

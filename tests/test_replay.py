@@ -1,4 +1,4 @@
-"""replay_log and the cairn command against a fake service on httpx.MockTransport (no server)."""
+"""replay_log against a fake service on httpx.MockTransport (no server)."""
 from __future__ import annotations
 
 import io
@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from clients.carmen import CarmenLog, CarmenScan
-from clients.cli import default_session_name, main, parse_config, UsageError
 from clients.client import CairnClient
 from clients.progress import ProgressBar
 from clients.replay import ReplayError, batch_id, replay_log
@@ -67,7 +66,8 @@ def test_replay_batches_consecutive_scans_with_deterministic_ids(tmp_path):
         result = replay_log(client, small_log(), "lab", config={"fusion": "icp"}, batch_size=3,
                             progress=False, tum_path=tmp_path / "t.tum", map_path=tmp_path / "m.png")
     assert service.created == {"name": "lab", "config": {"fusion": "icp"}}
-    assert [b["batch_id"] for b in service.batches] == ["lab-000000", "lab-000001", "lab-000002"]
+    assert [b["batch_id"] for b in service.batches] == [batch_id("lab", i) for i in range(3)] \
+        == ["lab-000000", "lab-000001", "lab-000002"]
     assert [len(b["scans"]) for b in service.batches] == [3, 3, 1]
     assert (result.session_id, result.scans_sent, result.batches) == ("s-1", 7, 3)
     assert service.flushes == 3  # flushed again after each timeout
@@ -92,29 +92,6 @@ def test_replay_refuses_non_increasing_stamps():
     with CairnClient("http://cairn.test", transport=httpx.MockTransport(FakeService())) as client:
         with pytest.raises(ReplayError, match="with_steady_clock"):
             replay_log(client, carmen, "x", progress=False)
-
-
-def test_batch_ids_and_session_names():
-    assert batch_id("intel", 12) == "intel-000012"
-    assert default_session_name("/data/intel-corrected.log.gz") == "intel-corrected"
-    assert default_session_name("sim.log") == "sim"
-
-
-def test_parse_config_inline_file_and_errors(tmp_path):
-    assert parse_config(None) is None
-    assert parse_config('{"fusion": "icp"}') == {"fusion": "icp"}
-    path = tmp_path / "c.json"
-    path.write_text('{"map": {"resolution_m": 0.1}}')
-    assert parse_config(str(path)) == {"map": {"resolution_m": 0.1}}
-    with pytest.raises(UsageError, match="neither inline JSON"):
-        parse_config(str(tmp_path / "absent.json"))
-    with pytest.raises(UsageError, match="not valid JSON"):
-        parse_config("{nope")
-
-
-def test_cli_reports_errors_without_a_traceback(tmp_path, capsys):
-    assert main(["replay", str(tmp_path / "absent.log"), "--url", "http://127.0.0.1:9"]) == 1
-    assert "no such CARMEN log" in capsys.readouterr().err
 
 
 def test_progress_bar_is_silent_off_a_terminal():

@@ -89,8 +89,9 @@ def test_intel_slice_with_noisy_odometry(live_server, tmp_path):
     odometry_errors = translation_errors(carmen.odometry, reference)
     summary = report("intel", errors, odometry_errors)
     print(summary)
-    assert np.sqrt(np.mean(errors ** 2)) < 0.3 * np.sqrt(np.mean(odometry_errors ** 2)), summary
-    assert errors.max() < 2.0, summary
+    # (odometry: about 8 m rms over these 150 scans; scan matching: a few decimetres)
+    assert np.sqrt(np.mean(errors ** 2)) < 0.15 * np.sqrt(np.mean(odometry_errors ** 2)), summary
+    assert errors.max() < 1.5, summary
 
     assert_map_shows_walls_and_free_space(map_path.read_bytes())
 
@@ -126,6 +127,8 @@ def test_simulated_floor_through_the_cairn_command(live_server, tmp_path):
     odometry_errors = translation_errors(run.odom_poses, run.true_poses)
     summary = report("sim", errors, odometry_errors)
     print(summary)
-    assert np.sqrt(np.mean(errors ** 2)) < 0.5 * np.sqrt(np.mean(odometry_errors ** 2)), summary
+    # (odometry: about 0.9 m rms; scan matching on clean walls: a few centimetres)
+    assert np.sqrt(np.mean(errors ** 2)) < 0.25 * np.sqrt(np.mean(odometry_errors ** 2)), summary
+    assert errors.max() < 0.5, summary
 
     assert_map_shows_walls_and_free_space(map_path.read_bytes())
