@@ -37,8 +37,13 @@ def replay(log_path: str | Path, url: str, session: str | None = None,
            max_range_m: float | None = None, batch_size: int = 20,
            config: dict[str, Any] | None = None, quiet: bool = False,
            api_key: str | None = None, flush_timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S,
+           resume_session_id: str | None = None,
            warn: Callable[[str], None] = lambda msg: None) -> ReplayResult:
-    """Replay a CARMEN log into a new session at ``url``; write TUM / PNG when paths are given."""
+    """Replay a CARMEN log into a new session at ``url``; write TUM / PNG when paths are given.
+
+    ``resume_session_id`` re-sends the log into an existing session instead (same ``session``
+    name as the first run): batches the server already holds are acknowledged, not applied again.
+    """
     carmen = read_carmen_log(log_path, max_range_m=max_range_m)
     if not len(carmen):
         raise UsageError(f"{log_path}: no FLASER scans in the log")
@@ -49,7 +54,8 @@ def replay(log_path: str | Path, url: str, session: str | None = None,
     with CairnClient(url, api_key=api_key) as client:
         return replay_log(client, carmen, session or default_session_name(log_path), config=config,
                           batch_size=batch_size, progress=not quiet, tum_path=tum_path,
-                          map_path=map_path, flush_timeout_s=flush_timeout_s)
+                          map_path=map_path, flush_timeout_s=flush_timeout_s,
+                          session_id=resume_session_id)
 
 
 def default_session_name(log_path: str | Path) -> str:
@@ -93,7 +99,7 @@ def _replay_command(args: argparse.Namespace) -> int:
     result = replay(args.log, args.url, session=args.session, tum_path=args.tum, map_path=args.map,
                     max_range_m=args.max_range, batch_size=args.batch_size,
                     config=parse_config(args.config), quiet=args.quiet, api_key=args.api_key,
-                    flush_timeout_s=args.flush_timeout, warn=warn)
+                    flush_timeout_s=args.flush_timeout, resume_session_id=args.resume, warn=warn)
     print(result.summary())
     return 0
 
@@ -122,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--api-key", default=None, help="API key, if the service requires one")
     p.add_argument("--flush-timeout", type=float, default=DEFAULT_FLUSH_TIMEOUT_S, metavar="S",
                    help="longest wait for processing after the last batch, s")
+    p.add_argument("--resume", default=None, metavar="SESSION_ID",
+                   help="re-send into this existing session (after an interrupted replay; same --session)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_replay_command)
     return parser

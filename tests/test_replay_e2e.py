@@ -4,6 +4,7 @@
    odometry noise, through ``replay_log`` (skipped without ../shared).
 2. A simulated L-shaped floor written as a CARMEN file and replayed by the
    ``cairn replay`` command in a subprocess (runs on a fresh clone).
+3. A replay re-sent into the same session after a SIGKILL: nothing applied twice.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
+from clients.carmen import CarmenLog, CarmenScan, read_carmen_log, write_carmen_log
 from clients.client import CairnClient
 from clients.replay import replay_log
 from clients.sim import l_shaped_floor, simulate_run
@@ -132,3 +133,22 @@ def test_simulated_floor_through_the_cairn_command(live_server, tmp_path):
     assert errors.max() < 0.5, summary
 
     assert_map_shows_walls_and_free_space(map_path.read_bytes())
+
+
+def test_resumed_replay_after_a_crash_applies_nothing_twice(live_server, tmp_path):
+    run = simulate_run(l_shaped_floor(), 60, np.random.default_rng(1), "medium", scan_period_s=0.5)
+    carmen = CarmenLog(scans=[CarmenScan(stamp=float(t), ranges=scan.ranges, odom=odom, reference=true)
+                              for t, scan, odom, true in zip(run.stamps, run.scans, run.odom_poses, run.true_poses)],
+                       max_range_m=run.scans[0].range_max, range_min_m=run.scans[0].range_min)
+    with CairnClient(live_server.url, retries=10, backoff_s=0.2) as client:
+        first = replay_log(client, carmen, "resume", batch_size=10, progress=False)
+        before = client.trajectory(first.session_id, format="tum")
+        live_server.kill()
+        live_server.restart()
+        # the whole log again into the same session, with the same deterministic batch ids
+        again = replay_log(client, carmen, "resume", batch_size=10, progress=False, session_id=first.session_id)
+        assert (again.batches, again.duplicates) == (6, 6)
+        assert client.get_session(first.session_id)["status"]["scans_accepted"] == 60
+        _, poses_before = read_tum(before)
+        _, poses_after = read_tum(client.trajectory(first.session_id, format="tum"))
+        np.testing.assert_allclose(poses_after, poses_before, atol=1e-6)
