@@ -17,6 +17,20 @@ from server.worker import PipelineFactory, default_pipeline
 API_VERSION = "0.1.0"
 
 
+def _description(settings: Settings) -> str:
+    return (
+        "Robots post batches of odometry and laser scans to a session; a per-session worker "
+        "turns them into a GTSAM pose graph; GETs read the last published estimate and never wait.\n\n"
+        "Errors are RFC 9457 problems (`application/problem+json`) naming each offending field.\n\n"
+        "**Limits** (set with `CAIRN_*` variables): "
+        f"request body {settings.max_body_bytes} bytes (`MAX_BODY_BYTES`, 413 beyond); "
+        f"{settings.max_scans_per_batch} scans (`MAX_SCANS_PER_BATCH`) and "
+        f"{settings.max_odometry_per_batch} odometry messages (`MAX_ODOMETRY_PER_BATCH`) per batch; "
+        f"{settings.max_beams_per_scan} beams per scan (`MAX_BEAMS_PER_SCAN`); "
+        f"flush waits at most {settings.flush_timeout_s} s (`FLUSH_TIMEOUT_S`)."
+    )
+
+
 def create_app(settings: Settings | None = None, pipeline_factory: PipelineFactory = default_pipeline) -> FastAPI:
     """Build the service on ``settings`` (default: ``get_settings()``, i.e. CAIRN_* variables)."""
     settings = settings or get_settings()
@@ -35,6 +49,7 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
         title="Cairn",
         version=API_VERSION,
         summary="Factor-graph 2D laser SLAM over HTTP: post odometry and scans, get trajectories and maps.",
+        description=_description(settings),
         lifespan=lifespan,
     )
     app.state.settings = settings

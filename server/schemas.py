@@ -37,7 +37,7 @@ class SessionCreate(_In):
 class SessionStatus(BaseModel):
     """Counters of a session: what the store accepted and what the worker has processed."""
 
-    state: str = Field(description="idle | processing | failed | stopped")
+    state: str = Field(description="starting | processing | settling (computing covariances) | idle | failed | stopped")
     batches_accepted: int
     batches_processed: int
     odometry_accepted: int

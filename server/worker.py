@@ -1,10 +1,14 @@
 """Per-session workers: each owns a SlamPipeline and feeds it the session's log in seq order.
 
 A worker wakes when the store accepts a batch, replays new batches from the
-store (odometry of a batch first, then its scans), and after each batch
-publishes an immutable :class:`Published` (snapshot + counters) by swapping one
-reference, so readers never wait for the optimiser. When it runs out of work
-it publishes once more with marginal covariances ("settled").
+store (odometry of a batch first, then its scans), and publishes an immutable
+:class:`Published` (snapshot + counters) by swapping one reference, so readers
+never wait for the optimiser. It publishes after every batch, except while it
+is catching up on a backlog, when it publishes at most every
+``PUBLISH_INTERVAL_S`` (a snapshot costs O(scans)). Once it has been idle for
+``SETTLE_AFTER_S``, or a flush asks, it publishes once more with marginal
+covariances ("settled"); the delay keeps marginals off the path of a robot
+streaming small batches.
 
 Pipeline exceptions are logged, counted and shown in the status; the worker
 keeps going with the next measurement.
@@ -29,7 +33,9 @@ from server.store import BatchRecord, Store
 log = logging.getLogger(__name__)
 
 PipelineFactory = Callable[[SessionConfig], Any]
-FETCH_BATCHES = 16  # batches read from the store per round trip
+FETCH_BATCHES = 16         # batches read from the store per round trip
+PUBLISH_INTERVAL_S = 0.2   # while catching up, publish at most this often
+SETTLE_AFTER_S = 0.5       # idle this long before computing covariances (a flush does not wait)
 
 
 def default_pipeline(config: SessionConfig):
@@ -63,6 +69,9 @@ class SessionWorker:
         self._cond = threading.Condition()
         self._accepted_seq = accepted_seq
         self._stopping = False
+        self._settle_requested = False
+        self._processed_seq = 0   # worker thread only; may run ahead of _published.seq
+        self._published_at = 0.0
         self._state = "starting"
         self._errors = 0
         self._last_error: str | None = None
@@ -99,6 +108,9 @@ class SessionWorker:
         """
         with self._cond:
             target = self._accepted_seq
+            if not self._published.settled or self._published.seq < target:
+                self._settle_requested = True
+                self._cond.notify_all()
 
             def done() -> bool:
                 pub = self._published
@@ -120,8 +132,8 @@ class SessionWorker:
         with self._cond:
             accepted, state = self._accepted_seq, self._state
             errors, last_error = self._errors, self._last_error
-        if state not in ("failed", "stopped", "starting"):
-            state = "idle" if pub.seq >= accepted and pub.settled else "processing"
+        if state == "running":
+            state = "processing" if accepted > pub.seq else "settling" if not pub.settled else "idle"
         return {
             "state": state,
             "batches_processed": pub.seq,
@@ -145,28 +157,55 @@ class SessionWorker:
             self._set_state("failed")
             return
         self._set_state("running")
+        idle_since = time.monotonic()
         while True:
-            with self._cond:
-                self._cond.wait_for(lambda: self._stopping or self._accepted_seq > self._published.seq
-                                    or not self._published.settled)
+            action = self._next_action(idle_since)
+            if action == "stop":
+                return
+            if action == "process":
+                if not self._process_some(pipeline):  # session deleted under us; wait to be stopped
+                    with self._cond:
+                        self._cond.wait_for(lambda: self._stopping, timeout=1.0)
+            elif action == "publish":
+                self._publish(pipeline, self._processed_seq, settled=False)
+            else:
+                with self._cond:
+                    self._settle_requested = False
+                self._publish(pipeline, self._processed_seq, settled=True)
+            idle_since = time.monotonic()
+
+    def _next_action(self, idle_since: float) -> str:
+        """Block until there is something to do: stop, process, publish or settle."""
+        with self._cond:
+            while True:
                 if self._stopping:
                     self._state = "stopped"
                     self._cond.notify_all()
-                    return
-                behind = self._accepted_seq > self._published.seq
-            if behind:
-                batches = self._store.batches_after(self.session_id, self._published.seq, FETCH_BATCHES)
-                if not batches:  # session deleted under us; wait to be stopped
-                    with self._cond:
-                        self._cond.wait_for(lambda: self._stopping, timeout=1.0)
+                    return "stop"
+                if self._accepted_seq > self._processed_seq:
+                    return "process"
+                if self._processed_seq > self._published.seq:
+                    return "publish"
+                if self._published.settled:
+                    self._cond.wait()
                     continue
-                for batch in batches:
-                    self._apply(pipeline, batch)
-                    self._publish(pipeline, batch.seq, settled=False)
-                    if self._stopping:
-                        break
-            else:
-                self._publish(pipeline, self._published.seq, settled=True)
+                wait_s = idle_since + SETTLE_AFTER_S - time.monotonic()
+                if self._settle_requested or wait_s <= 0:
+                    return "settle"
+                self._cond.wait(wait_s)
+
+    def _process_some(self, pipeline) -> bool:
+        """Apply the next few stored batches, publishing unless a backlog makes that wasteful."""
+        batches = self._store.batches_after(self.session_id, self._processed_seq, FETCH_BATCHES)
+        for batch in batches:
+            self._apply(pipeline, batch)
+            self._processed_seq = batch.seq
+            backlog = self._accepted_seq > batch.seq
+            if not backlog or time.monotonic() - self._published_at >= PUBLISH_INTERVAL_S:
+                self._publish(pipeline, batch.seq, settled=False)
+            if self._stopping:
+                break
+        return bool(batches)
 
     def _apply(self, pipeline, batch: BatchRecord) -> None:
         """Hand one stored batch to the pipeline: its odometry first, then its scans."""
@@ -194,6 +233,7 @@ class SessionWorker:
                               pipeline_status)
         with self._cond:
             self._published = published  # the atomic swap readers rely on
+            self._published_at = time.monotonic()
             self._cond.notify_all()
 
     def _guard(self, call, *args, **kwargs):
