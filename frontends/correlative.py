@@ -55,40 +55,38 @@ class CorrelativeResult:
 
 
 def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, window_theta_rad: float,
-           step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4) -> CorrelativeResult:
-    """Best pose of source points (n, 2) within guess ± window, on the grid's lattice."""
+           step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4, max_points: int = 150) -> CorrelativeResult:
+    """Best pose of source points (n, 2) within guess ± window, on the grid's lattice.
+
+    All rotations and coarse translations are scored in one vectorised gather.
+    """
     guess = np.asarray(guess, float)
+    src = source[:: max(1, int(np.ceil(source.shape[0] / max_points)))]
     res = grid.resolution_m
     thetas = guess[2] + np.arange(-window_theta_rad, window_theta_rad + 1e-9, step_theta_rad)
     half = int(np.ceil(window_xy_m / res))
-    # Coarse grid: max-pooled likelihood so no fine optimum is missed
+    # Coarse: max-pooled likelihood, so no fine optimum is missed
     coarse = maximum_filter(grid.values, size=coarse_factor, mode="constant")
-    offs_c = np.arange(-half, half + 1, coarse_factor)
-    ox, oy = np.meshgrid(offs_c, offs_c, indexing="xy")
-    offsets = np.stack([ox.ravel(), oy.ravel()], axis=1)                # (K, 2) cells
-    coarse_grid = LikelihoodGrid(coarse, grid.origin_xy, res)
-    best = []
-    for th in thetas:
-        base = _cells(source, th, guess[:2], grid)                        # (n, 2)
-        scores = coarse_grid.lookup(base[None, :, :] + offsets[:, None, :]).mean(axis=1)
-        k = int(np.argmax(scores))
-        best.append((float(scores[k]), th, offsets[k]))
-    best.sort(key=lambda b: -b[0])
-    # Fine search around the best few coarse cells
+    steps = np.arange(-half, half + 1, coarse_factor)
+    dx, dy = (a.ravel() for a in np.meshgrid(steps, steps, indexing="xy"))
+    cx, cy = _cells(src, thetas, guess[:2], grid)                          # (T, n)
+    scores = _score(coarse, cx[:, None, :] + dx[None, :, None], cy[:, None, :] + dy[None, :, None])  # (T, K)
+    order = np.argsort(scores, axis=None)[::-1][:4]
+    # Fine: full-resolution lattice around the best coarse cells, half-step rotations
     r = coarse_factor // 2
     fo = np.arange(-r, r + 1)
-    fx, fy = np.meshgrid(fo, fo, indexing="xy")
-    fine_offsets = np.stack([fx.ravel(), fy.ravel()], axis=1)
+    fdx, fdy = (a.ravel() for a in np.meshgrid(fo, fo, indexing="xy"))
     results = []
-    for _, th, off in best[:4]:
-        for dth in (-0.5 * step_theta_rad, 0.0, 0.5 * step_theta_rad):
-            base = _cells(source, th + dth, guess[:2], grid)
-            cand = off[None, :] + fine_offsets
-            scores = grid.lookup(base[None, :, :] + cand[:, None, :]).mean(axis=1)
-            k = int(np.argmax(scores))
-            xy = guess[:2] + cand[k] * res
-            results.append((float(scores[k]), np.array([xy[0], xy[1], th + dth])))
-    results.sort(key=lambda r_: -r_[0])
+    for flat in order:
+        t_i, k_i = np.unravel_index(flat, scores.shape)
+        ths = thetas[t_i] + np.array([-0.5, 0.0, 0.5]) * step_theta_rad
+        fcx, fcy = _cells(src, ths, guess[:2], grid)
+        ox, oy = dx[k_i] + fdx, dy[k_i] + fdy
+        fine = _score(grid.values, fcx[:, None, :] + ox[None, :, None], fcy[:, None, :] + oy[None, :, None])
+        a, b = np.unravel_index(int(np.argmax(fine)), fine.shape)
+        xy = guess[:2] + np.array([ox[b], oy[b]]) * res
+        results.append((float(fine[a, b]), np.array([xy[0], xy[1], ths[a]])))
+    results.sort(key=lambda item: -item[0])
     top_score, top_pose = results[0]
     # Ambiguity: the best refined candidate clearly away from the winner
     runner = 0.0
@@ -99,6 +97,20 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     return CorrelativeResult(top_pose, top_score, runner)
 
 
-def _cells(source: np.ndarray, theta: float, t: np.ndarray, grid: LikelihoodGrid) -> np.ndarray:
-    p = source @ rotation(theta).T + t
-    return np.floor((p - grid.origin_xy) / grid.resolution_m).astype(np.int64)
+def _cells(source: np.ndarray, thetas: np.ndarray, t: np.ndarray, grid: LikelihoodGrid):
+    """Integer cells (T, n) of the source rotated by each theta and shifted by t."""
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    px = c * source[:, 0] - s * source[:, 1] + t[0]
+    py = s * source[:, 0] + c * source[:, 1] + t[1]
+    cx = np.floor((px - grid.origin_xy[0]) / grid.resolution_m).astype(np.int64)
+    cy = np.floor((py - grid.origin_xy[1]) / grid.resolution_m).astype(np.int64)
+    return cx, cy
+
+
+def _score(values: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
+    """Mean likelihood over the last axis; cells outside the grid count 0."""
+    h, w = values.shape
+    inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+    flat = np.where(inside, cy * w + cx, 0)
+    v = values.ravel()[flat] * inside
+    return v.mean(axis=-1)

@@ -108,7 +108,7 @@ class IcpParams:
 
 def _gate_schedule(params: IcpParams, it: int) -> float:
     """Association gate shrinking geometrically from max to min (seed 003: decreasing thresholds)."""
-    frac = min(1.0, it / max(1, params.max_iterations // 3))
+    frac = min(1.0, it / 8.0)
     return params.max_correspondence_m * (params.min_correspondence_m / params.max_correspondence_m) ** frac
 
 
@@ -119,36 +119,38 @@ def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: 
     with nearest-neighbour association through the reference kd-tree.
     Raises DegenerateMatch when fewer than ``params.min_inliers`` pairs remain.
     """
-    source = np.asarray(source, dtype=float)
+    source = np.ascontiguousarray(source, dtype=float)
     x = np.array(initial_guess, dtype=float)
+    point_to_line = params.metric is IcpMetric.point_to_line
+    # a kd-tree miss returns index == size: give it a sentinel "not usable" slot
+    usable = np.append(reference.planar if point_to_line else np.ones(reference.size, bool), False)
     converged = False
     it = 0
     for it in range(1, params.max_iterations + 1):
         gate = _gate_schedule(params, it - 1)
         # Associate
-        R = rotation(x[2])
-        q = source @ R.T + x[:2]
-        dist, idx = reference.tree.query(q, k=1, distance_upper_bound=gate)
-        ok = np.isfinite(dist)
-        if params.metric is IcpMetric.point_to_line:
-            ok &= reference.planar[np.minimum(idx, reference.size - 1)]
-        if ok.sum() < params.min_inliers:
-            raise DegenerateMatch(f"only {int(ok.sum())} correspondences within {gate:.2f} m")
-        src, tgt_idx = source[ok], idx[ok]
+        c, s = np.cos(x[2]), np.sin(x[2])
+        q = source @ np.array([[c, s], [-s, c]]) + x[:2]
+        _, idx = reference.tree.query(q, k=1, distance_upper_bound=gate)
+        ok = usable[idx]
+        n_ok = int(np.count_nonzero(ok))
+        if n_ok < params.min_inliers:
+            raise DegenerateMatch(f"only {n_ok} correspondences within {gate:.2f} m")
         # Linearise
-        J, r = _residuals(src, q[ok], reference, tgt_idx, x[2], params.metric)
+        J, r = _residuals(source[ok], q[ok], reference, idx[ok], x[2], params.metric)
         w = _huber_weights(r, params.huber_m)
         # Solve the weighted normal equations
         Jw = J * w[:, None]
         H = Jw.T @ J
-        g = Jw.T @ r
+        H[np.diag_indices(3)] += 1e-9
         try:
-            step = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
+            step = -np.linalg.solve(H, Jw.T @ r)
         except np.linalg.LinAlgError:
             raise DegenerateMatch("singular normal equations") from None
-        x = x + step
-        x[2] = float(wrap_angle(x[2]))
-        if np.hypot(step[0], step[1]) < params.tolerance_m and abs(step[2]) < params.tolerance_rad and gate <= params.min_correspondence_m * 1.0001:
+        x += step
+        x[2] = (x[2] + np.pi) % (2.0 * np.pi) - np.pi
+        if (gate <= params.min_correspondence_m * 1.0001 and abs(step[2]) < params.tolerance_rad
+                and step[0] * step[0] + step[1] * step[1] < params.tolerance_m ** 2):
             converged = True
             break
     return _finish(source, reference, x, params, it, converged)
@@ -157,13 +159,18 @@ def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: 
 def _residuals(src, q, reference, tgt_idx, theta, metric):
     """Residuals and their Jacobians w.r.t. (tx, ty, theta)."""
     c, s = np.cos(theta), np.sin(theta)
-    dq = np.column_stack([-s * src[:, 0] - c * src[:, 1], c * src[:, 0] - s * src[:, 1]])  # dR/dθ q
-    diff = q - reference.points[tgt_idx]
+    sx, sy = src[:, 0], src[:, 1]
+    dqx, dqy = -s * sx - c * sy, c * sx - s * sy          # dR/dθ q
+    p = reference.points[tgt_idx]
     if metric is IcpMetric.point_to_line:
         n = reference.normals[tgt_idx]
-        r = np.einsum("ij,ij->i", n, diff)
-        J = np.column_stack([n[:, 0], n[:, 1], np.einsum("ij,ij->i", n, dq)])
+        nx, ny = n[:, 0], n[:, 1]
+        r = nx * (q[:, 0] - p[:, 0]) + ny * (q[:, 1] - p[:, 1])
+        J = np.empty((src.shape[0], 3))
+        J[:, 0], J[:, 1], J[:, 2] = nx, ny, nx * dqx + ny * dqy
         return J, r
+    dq = np.column_stack([dqx, dqy])
+    diff = q - p
     # point-to-point: two residual rows per pair, stacked
     r = diff.reshape(-1)
     J = np.zeros((src.shape[0] * 2, 3))

@@ -55,6 +55,11 @@ class LoopCloser:
         self.counters = LoopCounters()
         self._pending: list[LoopMatch] = []
         self._last: LoopMatch | None = None
+        self._local_maps: dict[int, tuple] = {}   # j -> (reference cloud, likelihood grid or None)
+
+    def invalidate(self) -> None:
+        """Forget cached local maps (the estimate moved)."""
+        self._local_maps.clear()
 
     def propose(self, k: int, poses: np.ndarray, path_m: np.ndarray, drift_var: np.ndarray) -> int | None:
         """The old keyframe most worth checking against keyframe k, or None.
@@ -62,6 +67,8 @@ class LoopCloser:
         poses (n, 3) keyframe estimates; path_m (n,) distance travelled to each;
         drift_var (n, 2) accumulated chain variance (m^2, rad^2).
         """
+        if self._last is not None and k - self._last.k < self.cfg.skip_after_loop:
+            return None
         eligible = np.flatnonzero(path_m[: k + 1] <= path_m[k] - self.cfg.min_path_m)
         if eligible.size == 0:
             return None
@@ -89,13 +96,8 @@ class LoopCloser:
                points_base: list, source: np.ndarray) -> LoopMatch | None:
         """Match keyframe k's points against j's local map; None when the match is not convincing."""
         cfg = self.cfg
-        lo, hi = max(0, j - cfg.local_map_keyframes), min(len(points_base), j + cfg.local_map_keyframes + 1)
-        hi = min(hi, k - 1)
-        clouds = [transform_points(between(poses[j], poses[i]), points_base[i]) for i in range(lo, hi)]
-        if not clouds:
-            return None
-        ref_pts = voxel_downsample(np.vstack(clouds), 0.025)
-        if ref_pts.shape[0] < 3 * self.icp.min_inliers:
+        ref_pts = self._local_points(j, k, poses, points_base)
+        if ref_pts is None:
             return None
         guess = between(poses[j], poses[k])
         d = float(np.hypot(guess[0], guess[1]))
@@ -103,14 +105,16 @@ class LoopCloser:
         win_xy = float(np.clip(3.0 * sig_xy, cfg.min_window_m, cfg.max_window_m))
         win_th = float(np.clip(3.0 * sig_th, np.radians(3.0), cfg.max_window_rad))
         start = guess
-        if win_xy > cfg.min_window_m or win_th > np.radians(3.0):
-            grid = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=win_xy + 1.0)
+        reference, grid = self._local_maps[j]
+        if win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad:
+            if grid is None:
+                grid = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=cfg.max_window_m + 1.0)
+                self._local_maps[j] = (reference, grid)
             corr = search(source, grid, guess, win_xy, win_th)
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
                 self.counters.rejected += 1
                 return None
             start = corr.pose
-        reference = build_reference(ref_pts)
         try:
             res = match(source, reference, start, self.icp)
             res = recover_from_local_minimum(source, reference, res, self.icp,
@@ -125,6 +129,21 @@ class LoopCloser:
         self.counters.verified += 1
         cov = res.covariance * self.inflation
         return LoopMatch(j, k, res.pose, cov, guess, res)
+
+    def _local_points(self, j: int, k: int, poses: np.ndarray, points_base: list):
+        """Points of j's neighbouring keyframes in j's frame (cached with their kd-tree)."""
+        lo = max(0, j - self.cfg.local_map_keyframes)
+        hi = min(len(points_base), j + self.cfg.local_map_keyframes + 1, k - 1)
+        if hi <= lo:
+            return None
+        if j in self._local_maps:
+            return self._local_maps[j][0].points
+        clouds = [transform_points(between(poses[j], poses[i]), points_base[i]) for i in range(lo, hi)]
+        ref_pts = voxel_downsample(np.vstack(clouds), 0.025)
+        if ref_pts.shape[0] < 3 * self.icp.min_inliers:
+            return None
+        self._local_maps[j] = (build_reference(ref_pts), None)
+        return ref_pts
 
     def gate(self, m: LoopMatch, poses: np.ndarray, drift_var: np.ndarray) -> list[LoopMatch]:
         """The loops to add now: ``m`` if it agrees with the estimate, or a confirmed pending pair."""

@@ -240,6 +240,7 @@ class SlamPipeline:
             big |= bool(np.hypot(err[0], err[1]) > 0.25 or abs(wrap_angle(err[2])) > 0.05)
         if big:
             self._graph.reoptimise_batch()
+            self._loops.invalidate()
         else:
             self._graph.update(extra_iterations=2)
         self.counters.timings_s["optimisation"] += time.perf_counter() - t0
