@@ -44,6 +44,7 @@ def build_likelihood_grid(points: np.ndarray, resolution_m: float = 0.05, sigma_
     occ[cells[:, 1], cells[:, 0]] = False
     dist_m = distance_transform_edt(occ) * resolution_m
     values = np.exp(-0.5 * (dist_m / sigma_m) ** 2).astype(np.float32)
+    values[0, :] = values[-1, :] = values[:, 0] = values[:, -1] = 0.0
     return LikelihoodGrid(values, lo, resolution_m)
 
 
@@ -55,7 +56,7 @@ class CorrelativeResult:
 
 
 def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, window_theta_rad: float,
-           step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4, max_points: int = 150) -> CorrelativeResult:
+           step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4, max_points: int = 100) -> CorrelativeResult:
     """Best pose of source points (n, 2) within guess ± window, on the grid's lattice.
 
     All rotations and coarse translations are scored in one vectorised gather.
@@ -110,7 +111,6 @@ def _cells(source: np.ndarray, thetas: np.ndarray, t: np.ndarray, grid: Likeliho
 def _score(values: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
     """Mean likelihood over the last axis; cells outside the grid count 0."""
     h, w = values.shape
-    inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
-    flat = np.where(inside, cy * w + cx, 0)
-    v = values.ravel()[flat] * inside
-    return v.mean(axis=-1)
+    # the grid's border cells are zero (build_likelihood_grid's margin), so clipping maps "outside" to 0
+    flat = np.clip(cy, 0, h - 1) * w + np.clip(cx, 0, w - 1)
+    return values.ravel()[flat].mean(axis=-1)

@@ -39,10 +39,13 @@ class ReferenceCloud:
         return int(self.points.shape[0])
 
 
-def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float = 0.5) -> ReferenceCloud:
+def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float = 0.5,
+                    radius_per_range: float = 0.06) -> ReferenceCloud:
     """Reference cloud with PCA normals from the ``neighbours`` nearest points.
 
-    points : ndarray (m, 2), reference frame, m
+    points : ndarray (m, 2), reference frame (a sensor pose at its origin), m
+    The neighbourhood radius grows with the distance from the origin, since
+    beams fan out: ``max(max_radius_m, radius_per_range * range)``.
     """
     points = np.ascontiguousarray(points, dtype=float)
     tree = cKDTree(points)
@@ -50,8 +53,9 @@ def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float
     k = min(neighbours, m)
     if k < 3:
         return ReferenceCloud(points, np.zeros_like(points), np.zeros(m, bool), tree)
-    dist, idx = tree.query(points, k=k, distance_upper_bound=max_radius_m)
-    valid = np.isfinite(dist)
+    radius = np.maximum(max_radius_m, radius_per_range * np.hypot(points[:, 0], points[:, 1]))
+    dist, idx = tree.query(points, k=k, distance_upper_bound=float(radius.max()))
+    valid = dist <= radius[:, None]
     idx = np.where(valid, idx, np.arange(m)[:, None])
     nb = points[idx]                                         # (m, k, 2)
     w = valid.astype(float)
@@ -70,6 +74,12 @@ def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float
     # line-like when the spread across is small against the spread along
     planar = (count >= 3) & (lam_min <= 0.1 * np.maximum(lam_max, 1e-12))
     return ReferenceCloud(points, normals, planar, tree)
+
+
+def reference_from_oriented(points: np.ndarray, normals: np.ndarray, planar: np.ndarray) -> ReferenceCloud:
+    """Reference cloud from points (m, 2) whose normals (m, 2) and line mask (m,) are already known."""
+    points = np.ascontiguousarray(points, dtype=float)
+    return ReferenceCloud(points, np.ascontiguousarray(normals, dtype=float), np.asarray(planar, bool), cKDTree(points))
 
 
 @dataclass(frozen=True)

@@ -18,9 +18,9 @@ import numpy as np
 
 from frontends.correlative import build_likelihood_grid, search
 from frontends.errors import DegenerateMatch
-from frontends.icp import IcpParams, IcpResult, build_reference, match, recover_from_local_minimum
+from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum
 from frontends.pose2d import between, compose, invert, transform_points, wrap_angle
-from frontends.scan import voxel_downsample
+from frontends.submap import OrientedScan, assemble_reference
 from graph.config import LoopClosure
 
 log = logging.getLogger(__name__)
@@ -93,10 +93,10 @@ class LoopCloser:
         return np.sqrt(var_xy), np.sqrt(dv[:, 1])
 
     def verify(self, j: int, k: int, poses: np.ndarray, drift_var: np.ndarray,
-               points_base: list, source: np.ndarray) -> LoopMatch | None:
+               scans: list[OrientedScan], source: np.ndarray) -> LoopMatch | None:
         """Match keyframe k's points against j's local map; None when the match is not convincing."""
         cfg = self.cfg
-        ref_pts = self._local_points(j, k, poses, points_base)
+        ref_pts = self._local_points(j, k, poses, scans)
         if ref_pts is None:
             return None
         guess = between(poses[j], poses[k])
@@ -130,20 +130,20 @@ class LoopCloser:
         cov = res.covariance * self.inflation
         return LoopMatch(j, k, res.pose, cov, guess, res)
 
-    def _local_points(self, j: int, k: int, poses: np.ndarray, points_base: list):
+    def _local_points(self, j: int, k: int, poses: np.ndarray, scans: list[OrientedScan]):
         """Points of j's neighbouring keyframes in j's frame (cached with their kd-tree)."""
         lo = max(0, j - self.cfg.local_map_keyframes)
-        hi = min(len(points_base), j + self.cfg.local_map_keyframes + 1, k - 1)
+        hi = min(len(scans), j + self.cfg.local_map_keyframes + 1, k - 1)
         if hi <= lo:
             return None
         if j in self._local_maps:
             return self._local_maps[j][0].points
-        clouds = [transform_points(between(poses[j], poses[i]), points_base[i]) for i in range(lo, hi)]
-        ref_pts = voxel_downsample(np.vstack(clouds), 0.025)
-        if ref_pts.shape[0] < 3 * self.icp.min_inliers:
+        rel = np.array([between(poses[j], poses[i]) for i in range(lo, hi)])
+        reference = assemble_reference(rel, scans[lo:hi], 0.025)
+        if reference.size < 3 * self.icp.min_inliers:
             return None
-        self._local_maps[j] = (build_reference(ref_pts), None)
-        return ref_pts
+        self._local_maps[j] = (reference, None)
+        return reference.points
 
     def gate(self, m: LoopMatch, poses: np.ndarray, drift_var: np.ndarray) -> list[LoopMatch]:
         """The loops to add now: ``m`` if it agrees with the estimate, or a confirmed pending pair."""

@@ -15,10 +15,11 @@ import numpy as np
 
 from frontends.errors import DegenerateMatch
 from frontends.fusion import covariance_intersection
-from frontends.icp import IcpParams, IcpResult, build_reference, match, recover_from_local_minimum
+from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum
 from frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covariance, start_to_end_frame
 from frontends.pose2d import between, compose, transform_points, wrap_angle
-from frontends.scan import LaserScan, voxel_downsample
+from frontends.scan import LaserScan
+from frontends.submap import OrientedScan, assemble_reference, orient_scan
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
@@ -34,7 +35,7 @@ class _Keyframe:
     scan_index: int
     stamp: float
     odom: np.ndarray            # odom2base at the stamp
-    points_base: np.ndarray     # (m, 2) matching points, base frame
+    scan: OrientedScan          # matching points with normals, base frame
     points_laser: np.ndarray    # (m, 2) all returned beams, laser frame (for maps)
     odom_cov: np.ndarray | None = None
 
@@ -131,7 +132,8 @@ class SlamPipeline:
         points_laser = scan.points(max_range_m=self.config.map.max_range_m)
         r = np.hypot(points_laser[:, 0], points_laser[:, 1])
         match_laser = points_laser[(r <= sm.max_range_m) & (r >= sm.min_range_m)]
-        points_base = voxel_downsample(transform_points(self._base2laser, match_laser), sm.voxel_m)
+        oriented = orient_scan(match_laser, scan.angle_increment, self._base2laser, sm.voxel_m)
+        points_base = oriented.points
         scan_index = len(self._scan_stamps)
         self._scan_stamps.append(scan.stamp)
         self.counters.scans_processed += 1
@@ -139,7 +141,7 @@ class SlamPipeline:
 
         if not self._keyframes:
             node = self._graph.add_first(odom)
-            self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, points_base, points_laser)
+            self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser)
             self._path_m.append(0.0)
             self._drift_var.append(np.zeros(2))
             self._scan_kf.append(node)
@@ -160,7 +162,7 @@ class SlamPipeline:
             t0 = time.perf_counter()
             self._graph.update()
             self.counters.timings_s["optimisation"] += time.perf_counter() - t0
-            self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, points_base, points_laser)
+            self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser)
             self._path_m.append(self._path_m[-1] + float(np.hypot(delta[0], delta[1])))
             self._drift_var.append(self._drift_var[-1] + np.array([cov[0, 0] + cov[1, 1], cov[2, 2]]))
             self._scan_kf.append(node)
@@ -224,7 +226,7 @@ class SlamPipeline:
         j = self._loops.propose(k, poses, path, drift)
         found = None
         if j is not None:
-            found = self._loops.verify(j, k, poses, drift, [kf.points_base for kf in self._keyframes], points_base)
+            found = self._loops.verify(j, k, poses, drift, [kf.scan for kf in self._keyframes], points_base)
         self.counters.timings_s["loop_search"] = self.counters.timings_s.get("loop_search", 0.0) + time.perf_counter() - t0
         if found is None:
             return
@@ -251,17 +253,17 @@ class SlamPipeline:
             return False
         return bool(np.hypot(delta[0], delta[1]) >= k.min_distance_m or abs(delta[2]) >= k.min_rotation_rad)
 
-    def _add_keyframe(self, node, scan_index, stamp, odom, odom_cov, points_base, points_laser) -> None:
+    def _add_keyframe(self, node, scan_index, stamp, odom, odom_cov, oriented, points_laser) -> None:
         cov = None if odom_cov is None else np.asarray(odom_cov, float)
-        self._keyframes.append(_Keyframe(node, scan_index, stamp, np.asarray(odom, float), points_base, points_laser, cov))
+        self._keyframes.append(_Keyframe(node, scan_index, stamp, np.asarray(odom, float), oriented, points_laser, cov))
 
     def _rebuild_reference(self) -> None:
         """Local map of the recent keyframes, in the newest keyframe's frame."""
         recent = self._keyframes[-self.config.scan_matching.submap_keyframes:]
         anchor = self._graph.pose(recent[-1].node)
-        clouds = [transform_points(between(anchor, self._graph.pose(kf.node)), kf.points_base) for kf in recent]
-        cloud = voxel_downsample(np.vstack(clouds), 0.5 * self.config.scan_matching.voxel_m)
-        self._reference = build_reference(cloud) if cloud.shape[0] >= self._icp.min_inliers else None
+        poses = np.array([between(anchor, self._graph.pose(kf.node)) for kf in recent])
+        ref = assemble_reference(poses, [kf.scan for kf in recent], 0.5 * self.config.scan_matching.voxel_m)
+        self._reference = ref if ref.size >= self._icp.min_inliers else None
 
     # ----------------------------------------------------------------- output
     def status(self) -> dict:
