@@ -79,8 +79,15 @@ class LoopClosure(_Strict):
     icp_basin_m: float = Field(0.4, gt=0, description="within this uncertainty ICP alone is trusted to converge")
     icp_basin_rad: float = Field(0.12, gt=0)
     skip_after_loop: int = Field(1, ge=1, description="keyframes to wait after an accepted loop before the next search")
-    max_window_m: float = Field(2.0, gt=0)
-    max_window_rad: float = Field(0.35, gt=0)
+    max_window_m: float = Field(6.0, gt=0)
+    max_window_rad: float = Field(0.45, gt=0)
+    chain_sigma_scale: float = Field(
+        2.0, ge=1, description="drift along a chain is partly systematic (wheel scale): widen its random-walk sigma")
+    min_conditioning: float = Field(
+        0.1, ge=0, le=1, description="wide searches need maps that constrain both axes (not a bare corridor)")
+    wide_search_every: int = Field(3, ge=1, description="keyframes between two wide (> 1.5 m) searches")
+    confirm_m: float = Field(0.5, gt=0, description="a loop moving the estimate more than this waits for a second one")
+    confirm_rad: float = Field(0.09, gt=0)
     consistency_m: float = Field(0.3, gt=0, description="two loops agree when their cycle closes within this")
     consistency_rad: float = Field(0.08, gt=0)
     gate_chi2: float = Field(16.3, gt=0, description="Mahalanobis gate for a loop agreeing with the estimate")

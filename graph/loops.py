@@ -42,6 +42,7 @@ class LoopCounters:
     verified: int = 0
     accepted: int = 0
     rejected: int = 0
+    ill_conditioned: int = 0
     pending: int = 0
 
 
@@ -55,7 +56,8 @@ class LoopCloser:
         self.counters = LoopCounters()
         self._pending: list[LoopMatch] = []
         self._last: LoopMatch | None = None
-        self._local_maps: dict[int, tuple] = {}   # j -> (reference cloud, likelihood grid or None)
+        self._local_maps: dict[int, tuple] = {}   # j -> (reference cloud, likelihood grid or None, conditioning)
+        self._last_wide_search = -10**9
 
     def invalidate(self) -> None:
         """Forget cached local maps (the estimate moved)."""
@@ -90,7 +92,8 @@ class LoopCloser:
             via = np.abs(drift_var[k] - drift_var[lk]) + np.abs(drift_var[j] - drift_var[lj]) + 1e-4
             dv = np.minimum(dv, via)
         var_xy = dv[:, 0] + dv[:, 1] * (np.asarray(dist_m) + 1.0) ** 2
-        return np.sqrt(var_xy), np.sqrt(dv[:, 1])
+        scale = self.cfg.chain_sigma_scale
+        return scale * np.sqrt(var_xy), scale * np.sqrt(dv[:, 1])
 
     def verify(self, j: int, k: int, poses: np.ndarray, drift_var: np.ndarray,
                scans: list[OrientedScan], source: np.ndarray) -> LoopMatch | None:
@@ -105,12 +108,21 @@ class LoopCloser:
         win_xy = float(np.clip(3.0 * sig_xy, cfg.min_window_m, cfg.max_window_m))
         win_th = float(np.clip(3.0 * sig_th, np.radians(3.0), cfg.max_window_rad))
         start = guess
-        reference, grid = self._local_maps[j]
-        if win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad:
+        reference, grid, conditioning = self._local_maps[j]
+        wide = win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad
+        if wide:
+            # A wide search in a map that does not pin down both axes (a corridor) aliases
+            if conditioning < cfg.min_conditioning:
+                self.counters.ill_conditioned += 1
+                return None
+            if win_xy > 1.5 and k - self._last_wide_search < cfg.wide_search_every:
+                return None
+            if win_xy > 1.5:
+                self._last_wide_search = k
             if grid is None:
                 grid = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=cfg.max_window_m + 1.0)
-                self._local_maps[j] = (reference, grid)
-            corr = search(source, grid, guess, win_xy, win_th)
+                self._local_maps[j] = (reference, grid, conditioning)
+            corr = search(source, grid, guess, win_xy, win_th, coarse_factor=8 if win_xy > 1.5 else 4)
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
                 self.counters.rejected += 1
                 return None
@@ -123,7 +135,8 @@ class LoopCloser:
         except DegenerateMatch:
             self.counters.rejected += 1
             return None
-        if res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate:
+        if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate
+                or (wide and _conditioning(res.information[:2, :2]) < cfg.min_conditioning)):
             self.counters.rejected += 1
             return None
         self.counters.verified += 1
@@ -142,7 +155,8 @@ class LoopCloser:
         reference = assemble_reference(rel, scans[lo:hi], 0.025)
         if reference.size < 3 * self.icp.min_inliers:
             return None
-        self._local_maps[j] = (reference, None)
+        n = reference.normals[reference.planar]
+        self._local_maps[j] = (reference, None, _conditioning(n.T @ n))
         return reference.points
 
     def gate(self, m: LoopMatch, poses: np.ndarray, drift_var: np.ndarray) -> list[LoopMatch]:
@@ -153,7 +167,8 @@ class LoopCloser:
         err[2] = float(wrap_angle(err[2]))
         prior = np.diag([sig_xy ** 2, sig_xy ** 2, sig_th ** 2]) + m.covariance
         maha = float(err @ np.linalg.solve(prior, err))
-        if maha <= self.cfg.gate_chi2:
+        big = np.hypot(err[0], err[1]) > self.cfg.confirm_m or abs(err[2]) > self.cfg.confirm_rad
+        if maha <= self.cfg.gate_chi2 and not big:
             return self._accept([m])
         # Large correction: wait for a second loop whose cycle with this one closes
         for p in reversed(self._pending):
@@ -179,3 +194,9 @@ class LoopCloser:
         self._last = loops[-1]
         self.counters.pending = len(self._pending)
         return loops
+
+
+def _conditioning(scatter: np.ndarray) -> float:
+    """Smallest over largest eigenvalue of a 2x2 scatter/information: 0 for a corridor, 1 for a room."""
+    ev = np.linalg.eigvalsh(0.5 * (scatter + scatter.T))
+    return float(max(ev[0], 0.0) / max(ev[-1], 1e-12))
