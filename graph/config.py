@@ -36,6 +36,18 @@ class OdometryNoise(_Strict):
     floor_rot_rad: float = Field(0.002, ge=0)
 
 
+class WheelConfig(_Strict):
+    """Differential-drive geometry and noise, for sessions that send raw wheel ticks (and IMU yaw rate)."""
+
+    wheel_diameter_m: float = Field(0.2, gt=0)
+    ticks_per_revolution: float = Field(1024.0, gt=0)
+    track_width_m: float = Field(0.5, gt=0, description="distance between the wheels' contact points")
+    sigma_wheel_frac: float = Field(0.02, ge=0, description="per-wheel distance noise, fraction of distance")
+    sigma_wheel_floor_m: float = Field(0.0005, ge=0, description="per-wheel distance noise floor per message")
+    sigma_yaw_rate_rad_s: float = Field(0.005, ge=0, description="IMU yaw-rate white noise")
+    use_imu_yaw: bool = Field(True, description="take heading change from the IMU when its stream covers the interval")
+
+
 class FusionMode(str, Enum):
     """How the edge between consecutive keyframes is formed."""
 
@@ -108,6 +120,7 @@ class SessionConfig(_Strict):
 
     base2laser: Pose2DConfig = Field(default_factory=Pose2DConfig, description="laser pose in the base frame")
     odometry_noise: OdometryNoise = Field(default_factory=OdometryNoise)
+    wheels: WheelConfig = Field(default_factory=WheelConfig)
     fusion: FusionMode = FusionMode.ci
     scan_matching: ScanMatching = Field(default_factory=ScanMatching)
     keyframes: Keyframes = Field(default_factory=Keyframes)

@@ -77,6 +77,7 @@ class SlamPipeline:
         self._path_m: list[float] = []          # distance travelled to each keyframe
         self._drift_var: list[np.ndarray] = []  # chain variance (m^2, rad^2) to each keyframe
         self._odom = OdometryBuffer()
+        self._wheels = None                      # raw wheel/IMU integrator, made on first use
         self._pending: deque[LaserScan] = deque()
         self._graph = PoseGraph()
         self._keyframes: list[_Keyframe] = []
@@ -97,6 +98,22 @@ class SlamPipeline:
         self._odom.add(stamp, pose, covariance)
         self.counters.odometry_received += 1
         self._drain()
+
+    def add_wheel_ticks(self, stamp: float, left_ticks: float, right_ticks: float) -> None:
+        """Cumulative wheel encoder counts; integrated into odometry (seed 002 §3.1)."""
+        for t, pose, cov in self._wheel_odometry().add_wheels(stamp, left_ticks, right_ticks):
+            self.add_odometry(t, pose, cov)
+
+    def add_imu(self, stamp: float, yaw_rate: float) -> None:
+        """IMU yaw rate, rad/s; its integral gives the heading change between wheel messages."""
+        for t, pose, cov in self._wheel_odometry().add_imu(stamp, yaw_rate):
+            self.add_odometry(t, pose, cov)
+
+    def _wheel_odometry(self):
+        if self._wheels is None:
+            from frontends.wheels import WheelImuOdometry
+            self._wheels = WheelImuOdometry.from_config(self.config.wheels)
+        return self._wheels
 
     def add_scan(self, scan: LaserScan) -> None:
         """A laser scan; processed once odometry covers its stamp."""
