@@ -1,6 +1,6 @@
-"""The ``cairn`` command: ``cairn serve`` and ``cairn replay`` (later ``evaluate``, ``bench``).
+"""The ``cairn`` command: ``cairn serve``, ``cairn replay`` and ``cairn evaluate``.
 
-Each subcommand is a pure function (``serve``, ``replay``) plus a thin adapter
+Each subcommand is a pure function (``serve``, ``replay``, ``evaluate``) plus a thin adapter
 that turns parsed flags into its arguments and prints the outcome.
 """
 from __future__ import annotations
@@ -8,13 +8,17 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from clients.carmen import read_carmen_log
 from clients.client import CairnClient
 from clients.replay import DEFAULT_FLUSH_TIMEOUT_S, ReplayResult, replay_log
 from frontends.errors import CairnError
+
+if TYPE_CHECKING:
+    from clients.evaluate import Comparison, TrajectoryEvaluation
 
 
 class UsageError(CairnError):
@@ -56,6 +60,38 @@ def replay(log_path: str | Path, url: str, session: str | None = None,
                           batch_size=batch_size, progress=not quiet, tum_path=tum_path,
                           map_path=map_path, flush_timeout_s=flush_timeout_s,
                           session_id=resume_session_id)
+
+
+def evaluate(ref_path: str | Path, est_paths: Sequence[str | Path], align: bool = True,
+             plot_path: str | Path | None = None) -> tuple[dict[str, Any], str]:
+    """Score one or two TUM estimates against a TUM reference; returns (JSON object, table text).
+
+    With two estimates, their APE and AAE distributions are compared by the KS two-sample test.
+    ``align=False`` anchors each estimate at its first pose instead of the best SE(2) fit.
+    """
+    # Imported here: scipy and the evaluation code load only for this command
+    from clients import evaluate as ev
+
+    if not 1 <= len(est_paths) <= 2:
+        raise UsageError(f"one or two estimates, got {len(est_paths)}")
+    ref_stamps, ref_poses = ev.read_trajectory(ref_path)
+    alignment = ev.Alignment.SE2 if align else ev.Alignment.FIRST_POSE
+    evaluations: list[TrajectoryEvaluation] = []
+    for path in est_paths:
+        est_stamps, est_poses = ev.read_trajectory(path)
+        evaluations.append(ev.evaluate_trajectory(ref_stamps, ref_poses, est_stamps, est_poses,
+                                                  alignment=alignment, name=Path(path).name))
+    if len(evaluations) == 2 and evaluations[0].name == evaluations[1].name:
+        evaluations = [replace(e, name=f"{e.name} ({i + 1})") for i, e in enumerate(evaluations)]
+    comparison: Comparison | None = ev.compare(*evaluations) if len(evaluations) == 2 else None
+    if plot_path is not None:
+        from clients.evaluate_plot import plot_evaluation
+
+        plot_evaluation(plot_path, ref_poses, evaluations, t0_s=float(ref_stamps[0]),
+                        title=f"reference {Path(ref_path).name}")
+    ref_name = str(ref_path)
+    return (ev.report_dict(ref_name, len(ref_stamps), evaluations, comparison),
+            ev.format_report(ref_name, len(ref_stamps), evaluations, comparison))
 
 
 def default_session_name(log_path: str | Path) -> str:
@@ -104,6 +140,14 @@ def _replay_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate_command(args: argparse.Namespace) -> int:
+    report, table = evaluate(args.reference, args.estimates, align=not args.no_align, plot_path=args.plot)
+    print(json.dumps(report) if args.json else table)
+    if args.plot and not args.json:
+        print(f"\nplot: {args.plot}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cairn", description="Factor-graph 2D laser SLAM served over HTTP.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -132,6 +176,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="re-send into this existing session (after an interrupted replay; same --session)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_replay_command)
+
+    p = commands.add_parser("evaluate", help="score TUM trajectories against a reference (APE, AAE, RPE, KS)",
+                            description="Pair poses by stamp (nearest within 5 ms), align each estimate to the "
+                                        "reference by the best SE(2) fit, and report APE / AAE per pose "
+                                        "(mean, std, rmse, max, final) and RPE over 1, 10, 100 poses; with two "
+                                        "estimates, the Kolmogorov-Smirnov two-sample test of their errors.")
+    p.add_argument("reference", metavar="REF.tum", help="reference trajectory (TUM, or 't x y theta')")
+    p.add_argument("estimates", metavar="EST.tum", nargs="+", help="one or two estimated trajectories")
+    p.add_argument("--no-align", action="store_true",
+                   help="anchor each estimate at its first pose instead of the best SE(2) alignment")
+    p.add_argument("--plot", default=None, metavar="OUT.png",
+                   help="draw trajectories, APE and AAE over time (needs the 'plot' extra: matplotlib)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.set_defaults(run=_evaluate_command)
     return parser
 
 
