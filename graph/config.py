@@ -121,6 +121,8 @@ class SessionConfig(_Strict):
     base2laser: Pose2DConfig = Field(default_factory=Pose2DConfig, description="laser pose in the base frame")
     odometry_noise: OdometryNoise = Field(default_factory=OdometryNoise)
     wheels: WheelConfig = Field(default_factory=WheelConfig)
+    odometry_calibration: bool = Field(
+        True, description="learn and remove systematic odometry error (scale, turn scale, drift) from scan matching")
     fusion: FusionMode = FusionMode.ci
     scan_matching: ScanMatching = Field(default_factory=ScanMatching)
     keyframes: Keyframes = Field(default_factory=Keyframes)

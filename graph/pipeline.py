@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from frontends.calibration import OdometryCalibrator
 from frontends.errors import DegenerateMatch
 from frontends.fusion import covariance_intersection
 from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum
@@ -20,6 +21,7 @@ from frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covari
 from frontends.pose2d import between, compose, transform_points, wrap_angle
 from frontends.scan import LaserScan
 from frontends.submap import OrientedScan, assemble_reference, orient_scan
+from frontends.wheels import WheelImuOdometry
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
@@ -77,6 +79,7 @@ class SlamPipeline:
         self._path_m: list[float] = []          # distance travelled to each keyframe
         self._drift_var: list[np.ndarray] = []  # chain variance (m^2, rad^2) to each keyframe
         self._odom = OdometryBuffer()
+        self._calibration = OdometryCalibrator()
         self._wheels = None                      # raw wheel/IMU integrator, made on first use
         self._pending: deque[LaserScan] = deque()
         self._graph = PoseGraph()
@@ -111,7 +114,6 @@ class SlamPipeline:
 
     def _wheel_odometry(self):
         if self._wheels is None:
-            from frontends.wheels import WheelImuOdometry
             self._wheels = WheelImuOdometry.from_config(self.config.wheels)
         return self._wheels
 
@@ -170,7 +172,10 @@ class SlamPipeline:
         last = self._keyframes[-1]
         # Odometry increment from the last keyframe, with its covariance
         delta_odom, cov_odom = increment_with_covariance(last.odom, last.odom_cov, odom, odom_cov, self._noise)
-        delta, cov, kind = self._estimate_increment(points_base, delta_odom, cov_odom)
+        raw_odom = delta_odom
+        if self.config.odometry_calibration:
+            delta_odom = self._calibration.correct(delta_odom)
+        delta, cov, kind, matched = self._estimate_increment(points_base, delta_odom, cov_odom)
 
         if self._is_keyframe(delta, scan.stamp - last.stamp):
             kf_pose = self._graph.pose(last.node)
@@ -180,6 +185,8 @@ class SlamPipeline:
             self._graph.update()
             self.counters.timings_s["optimisation"] += time.perf_counter() - t0
             self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser)
+            if matched is not None:
+                self._calibration.update(raw_odom, matched.pose, matched.information)
             self._path_m.append(self._path_m[-1] + float(np.hypot(delta[0], delta[1])))
             self._drift_var.append(self._drift_var[-1] + np.array([cov[0, 0] + cov[1, 1], cov[2, 2]]))
             self._scan_kf.append(node)
@@ -195,21 +202,21 @@ class SlamPipeline:
         """Increment from the last keyframe: odometry, scan matching, or their CI fusion."""
         mode = self.config.fusion
         if mode is FusionMode.odometry or self._reference is None or points_base.shape[0] < self._icp.min_inliers:
-            return delta_odom, cov_odom, "odometry"
+            return delta_odom, cov_odom, "odometry", None
         t0 = time.perf_counter()
         result = self._match(points_base, delta_odom)
         self.counters.timings_s["scan_matching"] += time.perf_counter() - t0
         if result is None:
-            return delta_odom, cov_odom, "odometry"
+            return delta_odom, cov_odom, "odometry", None
         icp_cov = result.covariance * self.config.scan_matching.covariance_inflation
         if mode is FusionMode.icp:
-            return result.pose, icp_cov, "scan"
+            return result.pose, icp_cov, "scan", result
         # CI fusion, seed 000 eqs. (3)-(4)
         t0 = time.perf_counter()
         icp_info = result.information / self.config.scan_matching.covariance_inflation
         fused = covariance_intersection(delta_odom, _inverse_psd(cov_odom), result.pose, icp_info)
         self.counters.timings_s["fusion"] += time.perf_counter() - t0
-        return fused.mean, fused.covariance, "fused"
+        return fused.mean, fused.covariance, "fused", result
 
     def _match(self, points_base, guess) -> IcpResult | None:
         sm = self.config.scan_matching
@@ -306,6 +313,7 @@ class SlamPipeline:
                 "total_s": round(g.optimise_s, 4),
             },
             "loop_closures": dict(self._loops.counters.__dict__),
+            "odometry_calibration": self._calibration.summary(),
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
         }
 
