@@ -325,7 +325,8 @@ def format_report(reference: str, n_reference: int, evaluations: Sequence[Trajec
         lines += ["", f"Kolmogorov-Smirnov two-sample test, {names[0]} vs {names[1]} (H0: same distribution)"]
         for label, test in (("APE", comparison.ape), ("AAE", comparison.aae)):
             verdict = "differ" if test.differ else "no evidence they differ"
-            lines.append(f"  {label}: D = {test.statistic:.4f}  p = {test.p_value:.4g}  "
+            p_text = f"p = {test.p_value:.4g}" if test.p_value > 0 else "p < 1e-300"  # float underflow
+            lines.append(f"  {label}: D = {test.statistic:.4f}  {p_text}  "
                          f"-> {verdict} at alpha = {test.alpha:g}")
     return "\n".join(lines)
 
