@@ -1,0 +1,154 @@
+"""The pose-graph backend: iSAM2 on a square loop, batch re-optimisation, marginals."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+
+from frontends.pose2d import between, compose
+from graph.backend import PoseGraph
+from graph.errors import GraphError
+
+SIGMAS = np.array([0.05, 0.05, np.radians(2.0)])   # x m, y m, theta rad per step
+STEP_INFO = np.diag(1.0 / SIGMAS ** 2)
+LOOP_INFO = np.diag(1.0 / np.array([0.01, 0.01, np.radians(0.5)]) ** 2)
+
+
+def square_loop(side_steps: int = 4) -> np.ndarray:
+    """True poses of a 4 m square driven in 1 m steps, turning left at each corner; back at the start."""
+    steps = [np.array([1.0, 0.0, 0.0])] * (side_steps - 1) + [np.array([1.0, 0.0, np.pi / 2])]
+    poses = [np.zeros(3)]
+    for _ in range(4):
+        for s in steps:
+            poses.append(compose(poses[-1], s))
+    return np.array(poses)
+
+
+def noisy_odometry(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Measured increments (n-1, 3): the true ones plus SIGMAS noise and a turning bias."""
+    inc = between(truth[:-1], truth[1:])
+    return inc + rng.normal(0.0, 1.0, inc.shape) * SIGMAS + np.array([0.0, 0.0, 0.02])
+
+
+def chain_graph(increments: np.ndarray) -> tuple[PoseGraph, np.ndarray]:
+    """Graph of dead-reckoned keyframes joined by the increments; returns it and the dead reckoning."""
+    graph = PoseGraph()
+    dead = [np.zeros(3)]
+    graph.add_first(dead[0])
+    for inc in increments:
+        dead.append(compose(dead[-1], inc))
+        j = graph.add_next(dead[-1])
+        graph.add_between(j - 1, j, inc, STEP_INFO, "odometry")
+        graph.update()
+    return graph, np.array(dead)
+
+
+@pytest.fixture
+def closed_square():
+    rng = np.random.default_rng(0)
+    truth = square_loop()
+    increments = noisy_odometry(truth, rng)
+    graph, dead = chain_graph(increments)
+    loop = np.zeros(3)                      # the last pose is the first again
+    graph.add_between(0, truth.shape[0] - 1, loop, LOOP_INFO, "loop")
+    graph.update(extra_iterations=2)
+    return graph, truth, dead, increments, loop
+
+
+def test_isam2_closes_the_loop(closed_square):
+    graph, truth, dead, _, loop = closed_square
+    est = graph.poses()
+    assert est.shape == truth.shape
+    end_gap_dead = np.hypot(*(dead[-1, :2] - dead[0, :2]))
+    end_gap = np.hypot(*(est[-1, :2] - est[0, :2]))
+    assert end_gap_dead > 0.5                       # the odometry alone does not close
+    assert end_gap < 0.05
+    err_dead = np.hypot(*(dead[:, :2] - truth[:, :2]).T).max()
+    err = np.hypot(*(est[:, :2] - truth[:, :2]).T).max()
+    assert err < 0.3 * err_dead
+    np.testing.assert_allclose(graph.pose(5), est[5])
+
+
+def fresh_levenberg_marquardt(increments, loop, prior_sigmas=(1e-3, 1e-3, 1e-4)) -> np.ndarray:
+    """The same problem built directly in GTSAM and solved by LM from the dead reckoning."""
+    g = gtsam.NonlinearFactorGraph()
+    init = gtsam.Values()
+    g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(0, 0, 0), gtsam.noiseModel.Diagonal.Sigmas(np.array(prior_sigmas))))
+    pose = np.zeros(3)
+    init.insert(X(0), gtsam.Pose2(*pose))
+    step = gtsam.noiseModel.Gaussian.Information(STEP_INFO)
+    for i, inc in enumerate(increments):
+        g.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(*inc), step))
+        pose = compose(pose, inc)
+        init.insert(X(i + 1), gtsam.Pose2(*pose))
+    g.add(gtsam.BetweenFactorPose2(X(0), X(len(increments)), gtsam.Pose2(*loop),
+                                   gtsam.noiseModel.Gaussian.Information(LOOP_INFO)))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    result = gtsam.LevenbergMarquardtOptimizer(g, init, params).optimize()
+    return np.array([[result.atPose2(X(i)).x(), result.atPose2(X(i)).y(), result.atPose2(X(i)).theta()]
+                     for i in range(len(increments) + 1)])
+
+
+def test_batch_reoptimisation_matches_a_fresh_solver(closed_square):
+    graph, _, _, increments, loop = closed_square
+    graph.reoptimise_batch()
+    expected = fresh_levenberg_marquardt(increments, loop)
+    np.testing.assert_allclose(graph.poses(), expected, atol=1e-5)
+    assert graph.batch_optimisations == 1
+    # and iSAM2 keeps working after the restart
+    j = graph.add_next(compose(graph.pose(graph.size - 1), [1.0, 0.0, 0.0]))
+    graph.add_between(j - 1, j, [1.0, 0.0, 0.0], STEP_INFO, "odometry")
+    graph.update()
+    np.testing.assert_allclose(between(graph.pose(j - 1), graph.pose(j)), [1.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_incremental_estimate_is_near_the_batch_optimum(closed_square):
+    graph, _, _, increments, loop = closed_square
+    expected = fresh_levenberg_marquardt(increments, loop)
+    np.testing.assert_allclose(graph.poses()[:, :2], expected[:, :2], atol=0.01)
+
+
+def test_marginal_covariances_grow_along_an_open_chain():
+    rng = np.random.default_rng(0)
+    truth = square_loop()[:9]
+    graph, _ = chain_graph(noisy_odometry(truth, rng))
+    covs = graph.marginal_covariances()
+    assert covs.shape == (9, 3, 3)
+    pos_var = covs[:, 0, 0] + covs[:, 1, 1]
+    heading_var = covs[:, 2, 2]
+    assert np.all(np.diff(pos_var) > 0) and np.all(np.diff(heading_var) > 0)
+    for c in covs:
+        assert np.all(np.linalg.eigvalsh(c) > 0)
+    # heading variance adds up step by step (prior is tiny)
+    assert heading_var[-1] == pytest.approx(8 * SIGMAS[2] ** 2, rel=0.05)
+    np.testing.assert_allclose(graph.marginal_covariance(8), covs[8], rtol=1e-6)
+
+
+def test_loop_closure_shrinks_the_far_end_uncertainty(closed_square):
+    graph, truth, _, increments, _ = closed_square
+    open_graph, _ = chain_graph(increments)
+    far = truth.shape[0] // 2 + 2
+    closed_var = np.trace(graph.marginal_covariances()[far][:2, :2])
+    open_var = np.trace(open_graph.marginal_covariances()[far][:2, :2])
+    assert closed_var < 0.7 * open_var
+    end = truth.shape[0] - 1
+    assert np.trace(graph.marginal_covariances()[end]) < 0.1 * np.trace(open_graph.marginal_covariances()[end])
+
+
+def test_records_and_first_pose_rules():
+    graph = PoseGraph()
+    assert graph.poses().shape == (0, 3) and graph.marginal_covariances().shape == (0, 3, 3)
+    graph.add_first([1.0, 2.0, 0.5])
+    with pytest.raises(GraphError):
+        graph.add_first([0.0, 0.0, 0.0])
+    j = graph.add_next([2.0, 2.0, 0.5])
+    graph.add_between(0, j, [1.0, 0.0, 0.0], STEP_INFO, "odometry", robust=True)
+    graph.update()
+    assert graph.size == 2
+    (rec,) = graph.records
+    assert (rec.i, rec.j, rec.kind, rec.robust) == (0, 1, "odometry", True)
+    np.testing.assert_allclose(graph.pose(0), [1.0, 2.0, 0.5], atol=1e-6)
+    np.testing.assert_allclose(graph.pose(1), compose([1.0, 2.0, 0.5], [1.0, 0.0, 0.0]), atol=1e-6)
