@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from clients.carmen import read_carmen_log
 from clients.client import CairnClient
-from clients.replay import DEFAULT_FLUSH_TIMEOUT_S, ReplayResult, replay_log
+from clients.replay import DEFAULT_FLUSH_TIMEOUT_S, OdometrySource, ReplayResult, replay_log
 from frontends.errors import CairnError
 
 if TYPE_CHECKING:
@@ -42,11 +42,14 @@ def replay(log_path: str | Path, url: str, session: str | None = None,
            config: dict[str, Any] | None = None, quiet: bool = False,
            api_key: str | None = None, flush_timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S,
            resume_session_id: str | None = None,
+           odometry_source: OdometrySource | str = OdometrySource.poses,
            warn: Callable[[str], None] = lambda msg: None) -> ReplayResult:
     """Replay a CARMEN log into a new session at ``url``; write TUM / PNG when paths are given.
 
     ``resume_session_id`` re-sends the log into an existing session instead (same ``session``
     name as the first run): batches the server already holds are acknowledged, not applied again.
+    ``odometry_source="wheels"`` sends encoder ticks and IMU yaw rates synthesised from the
+    log's poses, with the config's wheel geometry (see :mod:`clients.wheel_synth`).
     """
     carmen = read_carmen_log(log_path, max_range_m=max_range_m)
     if not len(carmen):
@@ -59,7 +62,7 @@ def replay(log_path: str | Path, url: str, session: str | None = None,
         return replay_log(client, carmen, session or default_session_name(log_path), config=config,
                           batch_size=batch_size, progress=not quiet, tum_path=tum_path,
                           map_path=map_path, flush_timeout_s=flush_timeout_s,
-                          session_id=resume_session_id)
+                          session_id=resume_session_id, odometry_source=odometry_source)
 
 
 def evaluate(ref_path: str | Path, est_paths: Sequence[str | Path], align: bool = True,
@@ -135,7 +138,8 @@ def _replay_command(args: argparse.Namespace) -> int:
     result = replay(args.log, args.url, session=args.session, tum_path=args.tum, map_path=args.map,
                     max_range_m=args.max_range, batch_size=args.batch_size,
                     config=parse_config(args.config), quiet=args.quiet, api_key=args.api_key,
-                    flush_timeout_s=args.flush_timeout, resume_session_id=args.resume, warn=warn)
+                    flush_timeout_s=args.flush_timeout, resume_session_id=args.resume,
+                    odometry_source=args.odometry_source, warn=warn)
     print(result.summary())
     return 0
 
@@ -174,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="longest wait for processing after the last batch, s")
     p.add_argument("--resume", default=None, metavar="SESSION_ID",
                    help="re-send into this existing session (after an interrupted replay; same --session)")
+    p.add_argument("--odometry-source", choices=[s.value for s in OdometrySource], default="poses",
+                   help="poses: the log's odometry poses; wheels: encoder ticks (40 Hz) and IMU yaw rates "
+                        "(100 Hz) synthesised from them with the config's wheel geometry (default poses)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_replay_command)
 

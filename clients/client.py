@@ -113,12 +113,19 @@ class CairnClient:
 
     # -- measurements ----------------------------------------------------------
     def post_batch(self, session_id: str, batch_id: str, odometry: Iterable[Mapping[str, Any]] = (),
-                   scans: Iterable[Mapping[str, Any]] = ()) -> dict:
+                   scans: Iterable[Mapping[str, Any]] = (), wheels: Iterable[Mapping[str, Any]] = (),
+                   imu: Iterable[Mapping[str, Any]] = ()) -> dict:
         """Send one batch; returns the 202 acknowledgement (``seq``, ``duplicate``, counts).
 
-        Retried on failure: the server applies a batch id once however often it arrives.
+        ``wheels`` and ``imu`` (raw encoder ticks, yaw rates) replace ``odometry`` in a session
+        that sends them. Retried on failure: the server applies a batch id once however often it arrives.
         """
         body = {"batch_id": batch_id, "odometry": list(odometry), "scans": list(scans)}
+        wheels, imu = list(wheels), list(imu)
+        if wheels:
+            body["wheels"] = wheels
+        if imu:
+            body["imu"] = imu
         return self._request("POST", f"/v1/sessions/{session_id}/batches", json=body).json()
 
     def flush(self, session_id: str, timeout_s: float = 60.0) -> dict:

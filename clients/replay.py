@@ -1,7 +1,12 @@
 """Replay a CARMEN log through a running Cairn service, as a robot would stream it.
 
 Each batch holds consecutive scans, each with the odometry pose at its stamp.
-Batch ids are deterministic (``{session}-{index:06d}``), so re-sending after a
+With ``odometry_source=wheels`` the batches carry raw encoder ticks (40 Hz) and
+IMU yaw rates (100 Hz) synthesised from the log's odometry poses instead
+(:mod:`clients.wheel_synth`), and the session config states the wheel geometry
+used: this is how the shared logs, which hold only poses, exercise the wheel
+path. Each batch then carries the wheel and IMU messages up to one wheel period
+past its last scan, so its scans are covered. Batch ids are deterministic (``{session}-{index:06d}``), so re-sending after a
 server restart or a lost reply is safe: the server applies each batch once.
 """
 from __future__ import annotations
@@ -9,12 +14,14 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import IO, Any, Mapping
 
 from clients.carmen import CarmenLog, CarmenScan
 from clients.client import CairnClient, FlushTimedOut
 from clients.progress import ProgressBar
+from clients.wheel_synth import WheelStreams, synthesize_wheel_streams
 from frontends.errors import CairnError
 
 log = logging.getLogger(__name__)
@@ -24,8 +31,19 @@ DEFAULT_FLUSH_TIMEOUT_S = 1800.0
 _FLUSH_POLL_S = 60.0
 
 
+WHEEL_RATE_HZ = 40.0    # synthesised encoder messages (seed 002 §3.2's robot)
+IMU_RATE_HZ = 100.0     # synthesised gyro messages
+
+
 class ReplayError(CairnError):
     """A log cannot be replayed as given, or the service did not finish processing it."""
+
+
+class OdometrySource(str, Enum):
+    """What a replay sends as odometry."""
+
+    poses = "poses"     # the log's odometry poses
+    wheels = "wheels"   # encoder ticks and IMU yaw rates synthesised from those poses
 
 
 @dataclass(frozen=True)
@@ -84,17 +102,28 @@ def replay_log(client: CairnClient, carmen: CarmenLog, session_name: str,
                progress: bool = True, progress_stream: IO[str] | None = None,
                tum_path: str | Path | None = None, map_path: str | Path | None = None,
                flush_timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S,
-               session_id: str | None = None) -> ReplayResult:
+               session_id: str | None = None,
+               odometry_source: OdometrySource | str = OdometrySource.poses) -> ReplayResult:
     """Create a session (or resume ``session_id``), stream the log, wait until processed.
 
     Writes the TUM trajectory to ``tum_path`` and the map PNG to ``map_path`` when given.
+    ``odometry_source=wheels`` sends synthesised wheel ticks and IMU yaw rates instead of poses,
+    with the geometry of the config's ``wheels`` (the defaults where it is silent; a resumed
+    session's own).
     """
+    odometry_source = OdometrySource(odometry_source)
     if batch_size < 1:
         raise ReplayError(f"batch_size must be at least 1, got {batch_size}")
     if not carmen.stamps_increasing:
         raise ReplayError("the log's stamps are not strictly increasing; "
                           "replay log.with_steady_clock() instead")
     t0 = time.monotonic()
+    streams = None
+    if odometry_source is OdometrySource.wheels:
+        if session_id is not None:
+            config = client.get_session(session_id)["config"]
+        config = with_wheel_geometry(config)
+        streams = wheel_streams(carmen, config["wheels"])
     if session_id is None:
         session_id = client.create_session(session_name, dict(config) if config is not None else None)["id"]
     log.info("replaying %d scans into session %s", len(carmen), session_id)
@@ -104,9 +133,18 @@ def replay_log(client: CairnClient, carmen: CarmenLog, session_name: str,
     with ProgressBar(len(scans), "scans", stream=progress_stream, quiet=not progress) as bar:
         for index, start in enumerate(range(0, len(scans), batch_size)):
             chunk = scans[start:start + batch_size]
-            ack = client.post_batch(session_id, batch_id(session_name, index),
-                                    odometry=[odometry_message(s) for s in chunk],
-                                    scans=[scan_message(s, carmen) for s in chunk])
+            if streams is None:
+                ack = client.post_batch(session_id, batch_id(session_name, index),
+                                        odometry=[odometry_message(s) for s in chunk],
+                                        scans=[scan_message(s, carmen) for s in chunk])
+            else:
+                # Raw streams up to one wheel period past the batch's last scan (all of them at the end)
+                lo = -1.0 if start == 0 else scans[start - 1].stamp + 1.0 / WHEEL_RATE_HZ
+                last = start + batch_size >= len(scans)
+                hi = float("inf") if last else chunk[-1].stamp + 1.0 / WHEEL_RATE_HZ
+                ack = client.post_batch(session_id, batch_id(session_name, index),
+                                        scans=[scan_message(s, carmen) for s in chunk],
+                                        wheels=streams.wheel_messages(lo, hi), imu=streams.imu_messages(lo, hi))
             batches += 1
             duplicates += bool(ack.get("duplicate"))
             bar.update(start + len(chunk))
@@ -129,6 +167,22 @@ def replay_log(client: CairnClient, carmen: CarmenLog, session_name: str,
                         batches=batches, duplicates=duplicates, post_s=post_s,
                         flush_s=wall_s - post_s, wall_s=wall_s, tum_path=tum_path, map_path=map_path,
                         status=status)
+
+
+def with_wheel_geometry(config: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The config with its ``wheels`` section complete (defaults filled in), so the session states it."""
+    from graph.config import WheelConfig  # pydantic only; kept off the import path of the poses replay
+
+    config = dict(config or {})
+    config["wheels"] = WheelConfig.model_validate(config.get("wheels") or {}).model_dump(mode="json")
+    return config
+
+
+def wheel_streams(carmen: CarmenLog, wheels: Mapping[str, Any]) -> WheelStreams:
+    """Encoder ticks and yaw rates along the log's odometry, for the given wheel geometry."""
+    return synthesize_wheel_streams(carmen.stamps, carmen.odometry, wheels["wheel_diameter_m"],
+                                    wheels["ticks_per_revolution"], wheels["track_width_m"],
+                                    wheel_rate_hz=WHEEL_RATE_HZ, imu_rate_hz=IMU_RATE_HZ)
 
 
 def wait_for_processing(client: CairnClient, session_id: str,

@@ -53,6 +53,12 @@ class StaleStamp(InvalidBatch):
     title, slug = "Stamp not newer than the session's last accepted stamp", "stale-stamp"
 
 
+class OdometrySourceConflict(InvalidBatch):
+    """Odometry poses in a session fed raw wheels/IMU, or the other way round: one source per session."""
+
+    title, slug = "One odometry source per session", "odometry-source-conflict"
+
+
 class LimitExceeded(ServiceError):
     """A request is over a documented size limit (see server.settings.Settings)."""
 

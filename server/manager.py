@@ -86,6 +86,11 @@ class SessionManager:
             "scans_accepted": record.scans,
             "last_odometry_stamp": record.last_odometry_stamp,
             "last_scan_stamp": record.last_scan_stamp,
+            "wheels_accepted": record.wheels,
+            "imu_accepted": record.imu,
+            "last_wheels_stamp": record.last_wheels_stamp,
+            "last_imu_stamp": record.last_imu_stamp,
+            "odometry_source": record.odometry_source,
             **self.worker(record.id).status(),
         }
 

@@ -42,12 +42,20 @@ class SessionStatus(BaseModel):
     batches_processed: int
     odometry_accepted: int
     odometry_processed: int
+    wheels_accepted: int = 0
+    wheels_processed: int = 0
+    imu_accepted: int = 0
+    imu_processed: int = 0
     scans_accepted: int
     scans_processed: int = Field(description="scans handed to the pipeline")
     scans_pending: int = Field(0, description="scans the pipeline holds, waiting for odometry")
     keyframes: int = 0
     last_odometry_stamp: float | None = None
     last_scan_stamp: float | None = None
+    last_wheels_stamp: float | None = None
+    last_imu_stamp: float | None = None
+    odometry_source: str | None = Field(
+        None, description="odometry (poses) | wheels (raw ticks and IMU); set by the first batch carrying either")
     snapshot_version: int = 0
     errors: int = Field(0, description="exceptions the pipeline raised (the worker kept going)")
     last_error: str | None = None
@@ -138,18 +146,47 @@ class ScanIn(_In):
         return errors
 
 
+class WheelTicksIn(_In):
+    """Cumulative wheel encoder counts at ``stamp`` (differential drive); geometry in the session's ``wheels`` config.
+
+    Counts are monotone cumulative numbers (a driver whose counter wraps unwraps it); forward is positive.
+    """
+
+    stamp: float = Field(ge=0, description="s")
+    left_ticks: float = Field(description="cumulative count of the left wheel since any fixed origin")
+    right_ticks: float = Field(description="cumulative count of the right wheel")
+
+
+class ImuIn(_In):
+    """Gyro yaw rate about the base's z axis at ``stamp``."""
+
+    stamp: float = Field(ge=0, description="s")
+    yaw_rate: float = Field(description="rad/s, counter-clockwise positive")
+
+
 class BatchIn(_In):
     """Measurements to append to a session. Inside a batch each stream's stamps strictly increase,
-    and each stream's first stamp must be newer than the last one the session accepted."""
+    and each stream's first stamp must be newer than the last one the session accepted.
+
+    Odometry comes either as poses (``odometry``) or raw (``wheels``, optionally with ``imu``):
+    one source per session, so a batch never carries both and a session that accepted one
+    refuses the other (422)."""
 
     batch_id: str = Field(min_length=1, max_length=200, description="client-chosen; a retry with the same id is not applied twice")
     odometry: list[OdometryIn] = Field(default_factory=list)
     scans: list[ScanIn] = Field(default_factory=list)
+    wheels: list[WheelTicksIn] = Field(default_factory=list, description="raw encoder counts, instead of odometry")
+    imu: list[ImuIn] = Field(default_factory=list, description="yaw rates, with wheels")
 
     def field_errors(self) -> list[FieldError]:
-        """Every rule the types cannot say: stamp order per stream, range limits, intensities length."""
+        """Every rule the types cannot say: stamp order per stream, one odometry source, range limits,
+        intensities length."""
         errors = []
-        for stream in ("odometry", "scans"):
+        for stream in ("wheels", "imu"):
+            if self.odometry and getattr(self, stream):
+                errors.append(FieldError(stream, "a batch carries odometry poses or raw wheels/imu, not both"
+                                                 " (one odometry source per session)"))
+        for stream in ("odometry", "scans", "wheels", "imu"):
             items = getattr(self, stream)
             for k in range(1, len(items)):
                 if items[k].stamp <= items[k - 1].stamp:
@@ -163,7 +200,9 @@ class BatchIn(_In):
 
     def payload(self) -> dict[str, Any]:
         """What the store keeps: the measurements, without the batch id."""
-        return self.model_dump(mode="json", include={"odometry", "scans"})
+        payload = self.model_dump(mode="json", include={"odometry", "scans", "wheels", "imu"})
+        # Absent raw streams stay absent, so pose batches keep the digest they always had
+        return {k: v for k, v in payload.items() if v or k in ("odometry", "scans")}
 
 
 def check_batch_limits(batch: BatchIn, settings: Settings) -> None:
@@ -174,6 +213,10 @@ def check_batch_limits(batch: BatchIn, settings: Settings) -> None:
     if len(batch.odometry) > settings.max_odometry_per_batch:
         errors.append(FieldError(
             "odometry", f"{len(batch.odometry)} messages, at most {settings.max_odometry_per_batch} per batch"))
+    for stream in ("wheels", "imu"):
+        if len(getattr(batch, stream)) > settings.max_odometry_per_batch:
+            errors.append(FieldError(stream, f"{len(getattr(batch, stream))} messages, at most "
+                                             f"{settings.max_odometry_per_batch} per batch (the odometry limit)"))
     for i, scan in enumerate(batch.scans):
         if len(scan.ranges) > settings.max_beams_per_scan:
             errors.append(FieldError(
@@ -188,6 +231,8 @@ class BatchAccepted(BaseModel):
     duplicate: bool = Field(description="true: this batch_id had already been accepted; nothing was applied again")
     odometry: int = Field(description="odometry messages accepted in this batch")
     scans: int = Field(description="scans accepted in this batch")
+    wheels: int = Field(0, description="wheel messages accepted in this batch")
+    imu: int = Field(0, description="imu messages accepted in this batch")
 
 
 class FlushResult(BaseModel):

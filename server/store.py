@@ -18,9 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from server.errors import BatchConflict, FieldError, StaleStamp, UnknownSession
+from server.errors import BatchConflict, FieldError, OdometrySourceConflict, StaleStamp, UnknownSession
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2          # 2: wheel and IMU streams
+# Payload streams, each with its own "newer than the last accepted stamp" rule
+STREAMS = ("odometry", "scans", "wheels", "imu")
 
 
 @dataclass(frozen=True)
@@ -36,11 +38,25 @@ class SessionRecord:
     scans: int = 0
     last_odometry_stamp: float | None = None
     last_scan_stamp: float | None = None
+    wheels: int = 0
+    imu: int = 0
+    last_wheels_stamp: float | None = None
+    last_imu_stamp: float | None = None
+
+    @property
+    def odometry_source(self) -> str | None:
+        """"odometry" (poses) or "wheels" (ticks and IMU) once a batch decided it; else None."""
+        if self.odometry:
+            return "odometry"
+        if self.wheels or self.imu:
+            return "wheels"
+        return None
 
 
 @dataclass(frozen=True)
 class BatchRecord:
-    """One accepted batch. ``payload`` holds ``{"odometry": [...], "scans": [...]}``."""
+    """One accepted batch. ``payload`` holds ``{"odometry": [...], "scans": [...], "wheels": [...], "imu": [...]}``
+    (older batches may lack ``wheels`` and ``imu``)."""
 
     session_id: str
     seq: int                    # 1, 2, ... per session, in acceptance order
@@ -56,6 +72,8 @@ class AppendResult:
     duplicate: bool             # True: this batch_id was already accepted with this content
     odometry: int
     scans: int
+    wheels: int = 0
+    imu: int = 0
 
 
 def batch_digest(payload: dict[str, Any]) -> str:
@@ -92,8 +110,11 @@ class Store(ABC):
         Same batch_id and content as an accepted batch -> its AppendResult with
         duplicate=True and nothing written; same batch_id, other content ->
         BatchConflict; a first stamp not newer than the session's last accepted
-        stamp of that stream -> StaleStamp. Stamps inside a payload must already
-        be strictly increasing per stream (the schema checks that).
+        stamp of that stream -> StaleStamp; ``odometry`` in a session that has
+        accepted ``wheels`` or ``imu``, or the other way round ->
+        OdometrySourceConflict (one odometry source per session). Stamps inside
+        a payload must already be strictly increasing per stream (the schema
+        checks that).
         """
 
     @abstractmethod
@@ -115,7 +136,11 @@ CREATE TABLE IF NOT EXISTS sessions (
     odometry            INTEGER NOT NULL DEFAULT 0,
     scans               INTEGER NOT NULL DEFAULT 0,
     last_odometry_stamp REAL,
-    last_scan_stamp     REAL
+    last_scan_stamp     REAL,
+    wheels              INTEGER NOT NULL DEFAULT 0,
+    imu                 INTEGER NOT NULL DEFAULT 0,
+    last_wheels_stamp   REAL,
+    last_imu_stamp      REAL
 );
 CREATE TABLE IF NOT EXISTS batches (
     session_id  TEXT NOT NULL REFERENCES sessions(id),
@@ -132,7 +157,10 @@ CREATE TABLE IF NOT EXISTS batches (
 """
 
 _SESSION_COLUMNS = ("id, name, config, created, batches, odometry, scans, "
-                    "last_odometry_stamp, last_scan_stamp")
+                    "last_odometry_stamp, last_scan_stamp, wheels, imu, last_wheels_stamp, last_imu_stamp")
+# Columns schema 2 added; a version-1 file gets them on open
+_V2_COLUMNS = (("wheels", "INTEGER NOT NULL DEFAULT 0"), ("imu", "INTEGER NOT NULL DEFAULT 0"),
+               ("last_wheels_stamp", "REAL"), ("last_imu_stamp", "REAL"))
 
 
 class SqliteStore(Store):
@@ -152,6 +180,10 @@ class SqliteStore(Store):
         self._db.execute("PRAGMA foreign_keys=ON")
         with self._lock:
             self._db.executescript(_DDL)
+            present = {row[1] for row in self._db.execute("PRAGMA table_info(sessions)")}
+            for name, decl in _V2_COLUMNS:
+                if name not in present:
+                    self._db.execute(f"ALTER TABLE sessions ADD COLUMN {name} {decl}")
             self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     # -- sessions -------------------------------------------------------------
@@ -192,9 +224,11 @@ class SqliteStore(Store):
         text = _canonical_json(payload)
         digest = hashlib.sha256(text.encode()).hexdigest()
         odometry, scans = payload.get("odometry", []), payload.get("scans", [])
+        wheels, imu = payload.get("wheels", []), payload.get("imu", [])
         with self._lock, self._transaction():
             session = self._db.execute(
-                "SELECT last_odometry_stamp, last_scan_stamp FROM sessions WHERE id = ? AND deleted = 0",
+                "SELECT last_odometry_stamp, last_scan_stamp, last_wheels_stamp, last_imu_stamp,"
+                " odometry, wheels + imu FROM sessions WHERE id = ? AND deleted = 0",
                 (session_id,),
             ).fetchone()
             if session is None:
@@ -210,9 +244,11 @@ class SqliteStore(Store):
                         f"batch_id {batch_id!r} was accepted as seq {prior[0]} with different content",
                         [FieldError("batch_id", "already used for a batch with different content")],
                     )
-                return AppendResult(seq=prior[0], duplicate=True, odometry=prior[2], scans=prior[3])
-            _check_newer(odometry, session[0], "odometry")
-            _check_newer(scans, session[1], "scans")
+                return AppendResult(seq=prior[0], duplicate=True, odometry=prior[2], scans=prior[3],
+                                    wheels=len(wheels), imu=len(imu))
+            _check_one_odometry_source(payload, has_poses=session[4] > 0, has_wheels=session[5] > 0)
+            for stream, last in zip(STREAMS, session[:4]):
+                _check_newer(payload.get(stream, []), last, stream)
             seq = self._db.execute(
                 "SELECT COALESCE(MAX(seq), 0) + 1 FROM batches WHERE session_id = ?", (session_id,)
             ).fetchone()[0]
@@ -223,13 +259,17 @@ class SqliteStore(Store):
             )
             self._db.execute(
                 "UPDATE sessions SET batches = batches + 1, odometry = odometry + ?, scans = scans + ?,"
+                " wheels = wheels + ?, imu = imu + ?,"
                 " last_odometry_stamp = COALESCE(?, last_odometry_stamp),"
-                " last_scan_stamp = COALESCE(?, last_scan_stamp) WHERE id = ?",
-                (len(odometry), len(scans),
-                 odometry[-1]["stamp"] if odometry else None,
-                 scans[-1]["stamp"] if scans else None, session_id),
+                " last_scan_stamp = COALESCE(?, last_scan_stamp),"
+                " last_wheels_stamp = COALESCE(?, last_wheels_stamp),"
+                " last_imu_stamp = COALESCE(?, last_imu_stamp) WHERE id = ?",
+                (len(odometry), len(scans), len(wheels), len(imu),
+                 *(items[-1]["stamp"] if items else None for items in (odometry, scans, wheels, imu)),
+                 session_id),
             )
-        return AppendResult(seq=seq, duplicate=False, odometry=len(odometry), scans=len(scans))
+        return AppendResult(seq=seq, duplicate=False, odometry=len(odometry), scans=len(scans),
+                            wheels=len(wheels), imu=len(imu))
 
     def batches_after(self, session_id: str, after_seq: int, limit: int = 64) -> list[BatchRecord]:
         with self._lock:
@@ -272,8 +312,22 @@ def _check_newer(items: list[dict], last_stamp: float | None, stream: str) -> No
         )
 
 
+def _check_one_odometry_source(payload: dict[str, Any], has_poses: bool, has_wheels: bool) -> None:
+    """Odometry poses and raw wheels/IMU are two sources of the same thing: a session takes one."""
+    if payload.get("odometry") and has_wheels:
+        raise OdometrySourceConflict(
+            "this session's odometry source is raw wheels/IMU; it cannot also take odometry poses",
+            [FieldError("odometry", "the session has accepted wheels or imu messages; send those, not poses")])
+    for stream in ("wheels", "imu"):
+        if payload.get(stream) and has_poses:
+            raise OdometrySourceConflict(
+                f"this session's odometry source is odometry poses; it cannot also take {stream}",
+                [FieldError(stream, "the session has accepted odometry poses; one odometry source per session")])
+
+
 def _session_from_row(row) -> SessionRecord:
     return SessionRecord(
         id=row[0], name=row[1], config=json.loads(row[2]), created=row[3], batches=row[4],
         odometry=row[5], scans=row[6], last_odometry_stamp=row[7], last_scan_stamp=row[8],
+        wheels=row[9], imu=row[10], last_wheels_stamp=row[11], last_imu_stamp=row[12],
     )

@@ -1,7 +1,9 @@
 """Per-session workers: each owns a SlamPipeline and feeds it the session's log in seq order.
 
 A worker wakes when the store accepts a batch, replays new batches from the
-store (odometry of a batch first, then its scans), and publishes an immutable
+store (its odometry first -- poses, or raw wheel ticks and IMU yaw rates merged
+in stamp order -- then its scans, so a scan never waits for odometry that came in
+its own batch), and publishes an immutable
 :class:`Published` (snapshot + counters) by swapping one reference, so readers
 never wait for the optimiser. It publishes after every batch, except while it
 is catching up on a backlog, when it publishes at most every
@@ -15,6 +17,7 @@ keeps going with the next measurement.
 """
 from __future__ import annotations
 
+import heapq
 import logging
 import threading
 import time
@@ -54,6 +57,8 @@ class Published:
     settled: bool = True            # True: published while idle, covariances computed when possible
     odometry_processed: int = 0
     scans_processed: int = 0
+    wheels_processed: int = 0
+    imu_processed: int = 0
     pipeline_status: dict[str, Any] = field(default_factory=dict)
 
 
@@ -77,6 +82,8 @@ class SessionWorker:
         self._last_error: str | None = None
         self._odometry_processed = 0
         self._scans_processed = 0
+        self._wheels_processed = 0
+        self._imu_processed = 0
         base2laser = config.get("base2laser", {})
         self._published = Published(
             Snapshot.empty((base2laser.get("x", 0.0), base2laser.get("y", 0.0), base2laser.get("theta", 0.0))))
@@ -139,6 +146,8 @@ class SessionWorker:
             "batches_processed": pub.seq,
             "odometry_processed": pub.odometry_processed,
             "scans_processed": pub.scans_processed,
+            "wheels_processed": pub.wheels_processed,
+            "imu_processed": pub.imu_processed,
             "scans_pending": int(pub.pipeline_status.get("scans_pending", 0)),
             "keyframes": int(pub.pipeline_status.get("keyframes", len(pub.snapshot.keyframe_index))),
             "snapshot_version": pub.snapshot.version,
@@ -208,11 +217,24 @@ class SessionWorker:
         return bool(batches)
 
     def _apply(self, pipeline, batch: BatchRecord) -> None:
-        """Hand one stored batch to the pipeline: its odometry first, then its scans."""
+        """Hand one stored batch to the pipeline: its odometry first, then its scans.
+
+        Raw wheel and IMU messages are merged by stamp (IMU first on a tie, so a
+        wheel step ending at that stamp is already covered by the gyro).
+        """
         for odo in batch.payload.get("odometry", []):
             self._odometry_processed += 1
             cov = covariance_matrix(odo["covariance"]) if odo.get("covariance") is not None else None
             self._guard(pipeline.add_odometry, odo["stamp"], np.array([odo["x"], odo["y"], odo["theta"]]), cov)
+        imu = ((m["stamp"], 0, m) for m in batch.payload.get("imu", []))
+        wheels = ((m["stamp"], 1, m) for m in batch.payload.get("wheels", []))
+        for _, kind, m in heapq.merge(imu, wheels, key=lambda item: item[:2]):
+            if kind == 0:
+                self._imu_processed += 1
+                self._guard(pipeline.add_imu, m["stamp"], m["yaw_rate"])
+            else:
+                self._wheels_processed += 1
+                self._guard(pipeline.add_wheel_ticks, m["stamp"], m["left_ticks"], m["right_ticks"])
         for s in batch.payload.get("scans", []):
             self._scans_processed += 1
             self._guard(lambda: pipeline.add_scan(LaserScan(
@@ -230,7 +252,7 @@ class SessionWorker:
         if settled:
             pipeline_status = {**pipeline_status, "covariance_s": round(time.perf_counter() - t0, 6)}
         published = Published(snapshot, seq, settled, self._odometry_processed, self._scans_processed,
-                              pipeline_status)
+                              self._wheels_processed, self._imu_processed, pipeline_status)
         with self._cond:
             self._published = published  # the atomic swap readers rely on
             self._published_at = time.monotonic()

@@ -23,7 +23,7 @@ def post_batch(session_id: str, batch: BatchIn, manager: ManagerDep, settings: S
         raise InvalidBatch("the batch breaks a rule the schema cannot express", errors)
     result = manager.append(session_id, batch)
     return BatchAccepted(batch_id=batch.batch_id, seq=result.seq, duplicate=result.duplicate,
-                         odometry=result.odometry, scans=result.scans)
+                         odometry=result.odometry, scans=result.scans, wheels=result.wheels, imu=result.imu)
 
 
 @router.post("/flush", response_model=FlushResult, responses=problem_responses(404, 504))
