@@ -284,11 +284,11 @@ def recover_from_local_minimum(source, reference, result: IcpResult, params: Icp
             cand = match(source, reference, base + np.asarray(d), params)
         except DegenerateMatch:
             continue
-        if _score(cand) < _score(best):
+        if score_match(cand) < score_match(best):
             best = cand
     return best
 
 
-def _score(r: IcpResult) -> float:
+def score_match(r: IcpResult) -> float:
     """Lower is better: mean squared residual, penalised by the unmatched share."""
     return r.quality / max(r.inlier_ratio, 1e-3) ** 2

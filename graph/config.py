@@ -67,6 +67,8 @@ class ScanMatching(_Strict):
     submap_keyframes: int = Field(12, ge=1, le=200, description="recent keyframes in the local map")
     min_inlier_ratio: float = Field(0.15, ge=0, le=1, description="below it a match is rejected")
     max_rmse_m: float = Field(0.08, gt=0, description="above it a match is rejected")
+    basin_check_m: float = Field(0.1, gt=0, description="a match this far from the odometry guess is re-checked near it")
+    basin_check_rad: float = Field(0.035, gt=0)
     covariance_inflation: float = Field(
         25.0, ge=1,
         description="variance factor on Censi's covariance: neighbouring beams' errors are correlated, "
@@ -86,13 +88,13 @@ class LoopClosure(_Strict):
     search_radius_m: float = Field(3.0, gt=0, description="candidate keyframes within this of the estimate")
     local_map_keyframes: int = Field(5, ge=0, description="keyframes each side of the candidate in its local map")
     min_inlier_ratio: float = Field(0.4, ge=0, le=1)
-    max_rmse_m: float = Field(0.05, gt=0)
+    max_rmse_m: float = Field(0.03, gt=0)
     min_window_m: float = Field(0.3, gt=0, description="smallest correlative search half-width")
     icp_basin_m: float = Field(0.4, gt=0, description="within this uncertainty ICP alone is trusted to converge")
     icp_basin_rad: float = Field(0.12, gt=0)
     skip_after_loop: int = Field(1, ge=1, description="keyframes to wait after an accepted loop before the next search")
-    max_window_m: float = Field(6.0, gt=0)
-    max_window_rad: float = Field(0.45, gt=0)
+    max_window_m: float = Field(10.0, gt=0)
+    max_window_rad: float = Field(0.8, gt=0)
     chain_sigma_scale: float = Field(
         2.0, ge=1, description="drift along a chain is partly systematic (wheel scale): widen its random-walk sigma")
     min_conditioning: float = Field(

@@ -58,10 +58,7 @@ class LoopCloser:
         self._last: LoopMatch | None = None
         self._local_maps: dict[int, tuple] = {}   # j -> (reference cloud, likelihood grid or None, conditioning)
         self._last_wide_search = -10**9
-
-    def invalidate(self) -> None:
-        """Forget cached local maps (the estimate moved)."""
-        self._local_maps.clear()
+        self.last_reason = ""                     # why the last verification failed (diagnostics)
 
     def propose(self, k: int, poses: np.ndarray, path_m: np.ndarray, drift_var: np.ndarray) -> int | None:
         """The old keyframe most worth checking against keyframe k, or None.
@@ -95,11 +92,15 @@ class LoopCloser:
         scale = self.cfg.chain_sigma_scale
         return scale * np.sqrt(var_xy), scale * np.sqrt(dv[:, 1])
 
-    def verify(self, j: int, k: int, poses: np.ndarray, drift_var: np.ndarray,
+    def verify(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
                scans: list[OrientedScan], source: np.ndarray) -> LoopMatch | None:
-        """Match keyframe k's points against j's local map; None when the match is not convincing."""
+        """Match keyframe k's points against j's local map; None when the match is not convincing.
+
+        poses (n, 3) global estimates (for the guess); chain (n, 3) poses composed
+        from sequential edges only (for placing j's neighbours consistently).
+        """
         cfg = self.cfg
-        ref_pts = self._local_points(j, k, poses, scans)
+        ref_pts = self._local_points(j, k, chain, scans)
         if ref_pts is None:
             return None
         guess = between(poses[j], poses[k])
@@ -113,17 +114,23 @@ class LoopCloser:
         if wide:
             # A wide search in a map that does not pin down both axes (a corridor) aliases
             if conditioning < cfg.min_conditioning:
+                self.last_reason = f"map conditioning {conditioning:.3f}"
                 self.counters.ill_conditioned += 1
                 return None
             if win_xy > 1.5 and k - self._last_wide_search < cfg.wide_search_every:
+                self.last_reason = "rate-limited"
                 return None
             if win_xy > 1.5:
                 self._last_wide_search = k
             if grid is None:
-                grid = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=cfg.max_window_m + 1.0)
+                # cells beyond the map score 0 either way, so a small margin suffices
+                grid = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=1.0)
                 self._local_maps[j] = (reference, grid, conditioning)
-            corr = search(source, grid, guess, win_xy, win_th, coarse_factor=8 if win_xy > 1.5 else 4)
+            far = win_xy > 1.5
+            corr = search(source, grid, guess, win_xy, win_th, coarse_factor=8 if far else 4,
+                          step_theta_rad=np.radians(2.0 if far else 1.0))
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
+                self.last_reason = f"correlative score {corr.score:.2f} runner-up {corr.runner_up:.2f}"
                 self.counters.rejected += 1
                 return None
             start = corr.pose
@@ -132,18 +139,21 @@ class LoopCloser:
             res = recover_from_local_minimum(source, reference, res, self.icp,
                                              quality_threshold_m2=(0.5 * cfg.max_rmse_m) ** 2,
                                              offset_m=0.25, offset_rad=0.1)
-        except DegenerateMatch:
+        except DegenerateMatch as exc:
+            self.last_reason = f"icp: {exc}"
             self.counters.rejected += 1
             return None
         if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate
                 or (wide and _conditioning(res.information[:2, :2]) < cfg.min_conditioning)):
+            self.last_reason = (f"icp inliers {res.inlier_ratio:.2f} rmse {res.rmse_m:.3f} "
+                                f"cond {_conditioning(res.information[:2, :2]):.3f}")
             self.counters.rejected += 1
             return None
         self.counters.verified += 1
         cov = res.covariance * self.inflation
         return LoopMatch(j, k, res.pose, cov, guess, res)
 
-    def _local_points(self, j: int, k: int, poses: np.ndarray, scans: list[OrientedScan]):
+    def _local_points(self, j: int, k: int, chain: np.ndarray, scans: list[OrientedScan]):
         """Points of j's neighbouring keyframes in j's frame (cached with their kd-tree)."""
         lo = max(0, j - self.cfg.local_map_keyframes)
         hi = min(len(scans), j + self.cfg.local_map_keyframes + 1, k - 1)
@@ -151,7 +161,7 @@ class LoopCloser:
             return None
         if j in self._local_maps:
             return self._local_maps[j][0].points
-        rel = np.array([between(poses[j], poses[i]) for i in range(lo, hi)])
+        rel = np.array([between(chain[j], chain[i]) for i in range(lo, hi)])
         reference = assemble_reference(rel, scans[lo:hi], 0.025)
         if reference.size < 3 * self.icp.min_inliers:
             return None
@@ -182,7 +192,8 @@ class LoopCloser:
 
     def _consistent(self, a: LoopMatch, b: LoopMatch, poses: np.ndarray) -> bool:
         """Cycle j_a -> k_a -> k_b -> j_b -> j_a through both loops and two short chains."""
-        if a.k == b.k:
+        # independent evidence only: a second match against the same local map repeats its aliasing
+        if a.k == b.k or a.j == b.j:
             return False
         cycle = compose(compose(compose(a.measurement, between(poses[a.k], poses[b.k])), invert(b.measurement)),
                         between(poses[b.j], poses[a.j]))

@@ -9,14 +9,14 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from frontends.calibration import OdometryCalibrator
 from frontends.errors import DegenerateMatch
 from frontends.fusion import covariance_intersection
-from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum
+from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum, score_match
 from frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covariance, start_to_end_frame
 from frontends.pose2d import between, compose, transform_points, wrap_angle
 from frontends.scan import LaserScan
@@ -51,6 +51,7 @@ class _Counters:
     matches_ok: int = 0
     matches_failed: int = 0
     matches_recovered: int = 0
+    matches_basin: int = 0
     degenerate_matches: int = 0
     timings_s: dict = field(default_factory=lambda: {"scan_matching": 0.0, "fusion": 0.0, "optimisation": 0.0})
 
@@ -77,6 +78,7 @@ class SlamPipeline:
         )
         self._loops = LoopCloser(c.loop_closure, self._icp, sm.covariance_inflation)
         self._path_m: list[float] = []          # distance travelled to each keyframe
+        self._chain: list[np.ndarray] = []      # keyframe poses composed from sequential edges only
         self._drift_var: list[np.ndarray] = []  # chain variance (m^2, rad^2) to each keyframe
         self._odom = OdometryBuffer()
         self._calibration = OdometryCalibrator()
@@ -162,6 +164,7 @@ class SlamPipeline:
             node = self._graph.add_first(odom)
             self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser)
             self._path_m.append(0.0)
+            self._chain.append(np.asarray(odom, float))
             self._drift_var.append(np.zeros(2))
             self._scan_kf.append(node)
             self._scan_rel.append(np.zeros(3))
@@ -188,6 +191,7 @@ class SlamPipeline:
             if matched is not None:
                 self._calibration.update(raw_odom, matched.pose, matched.information)
             self._path_m.append(self._path_m[-1] + float(np.hypot(delta[0], delta[1])))
+            self._chain.append(compose(self._chain[-1], delta))
             self._drift_var.append(self._drift_var[-1] + np.array([cov[0, 0] + cov[1, 1], cov[2, 2]]))
             self._scan_kf.append(node)
             self._scan_rel.append(np.zeros(3))
@@ -208,12 +212,13 @@ class SlamPipeline:
         self.counters.timings_s["scan_matching"] += time.perf_counter() - t0
         if result is None:
             return delta_odom, cov_odom, "odometry", None
-        icp_cov = result.covariance * self.config.scan_matching.covariance_inflation
+        inflation = self.config.scan_matching.covariance_inflation
+        icp_cov = result.covariance * inflation
         if mode is FusionMode.icp:
             return result.pose, icp_cov, "scan", result
         # CI fusion, seed 000 eqs. (3)-(4)
         t0 = time.perf_counter()
-        icp_info = result.information / self.config.scan_matching.covariance_inflation
+        icp_info = result.information / inflation
         fused = covariance_intersection(delta_odom, _inverse_psd(cov_odom), result.pose, icp_info)
         self.counters.timings_s["fusion"] += time.perf_counter() - t0
         return fused.mean, fused.covariance, "fused", result
@@ -229,6 +234,18 @@ class SlamPipeline:
             if better is not result:
                 self.counters.matches_recovered += 1
             result = better
+            # Basin check: a match that wandered far from a good guess may have slid along a
+            # corridor into clutter; refine from the guess with a tight gate and keep the better
+            step = result.pose - np.asarray(guess)
+            if np.hypot(step[0], step[1]) > sm.basin_check_m or abs(wrap_angle(step[2])) > sm.basin_check_rad:
+                tight = replace(self._icp, max_correspondence_m=1.5 * self._icp.min_correspondence_m)
+                try:
+                    near = match(points_base, self._reference, guess, tight)
+                    if score_match(near) < score_match(result):
+                        result = near
+                        self.counters.matches_basin += 1
+                except DegenerateMatch:
+                    pass
         except DegenerateMatch as exc:
             log.debug("scan match failed: %s", exc)
             self.counters.matches_failed += 1
@@ -250,7 +267,8 @@ class SlamPipeline:
         j = self._loops.propose(k, poses, path, drift)
         found = None
         if j is not None:
-            found = self._loops.verify(j, k, poses, drift, [kf.scan for kf in self._keyframes], points_base)
+            found = self._loops.verify(j, k, poses, np.asarray(self._chain), drift,
+                                       [kf.scan for kf in self._keyframes], points_base)
         self.counters.timings_s["loop_search"] = self.counters.timings_s.get("loop_search", 0.0) + time.perf_counter() - t0
         if found is None:
             return
@@ -266,7 +284,6 @@ class SlamPipeline:
             big |= bool(np.hypot(err[0], err[1]) > 0.25 or abs(wrap_angle(err[2])) > 0.05)
         if big:
             self._graph.reoptimise_batch()
-            self._loops.invalidate()
         else:
             self._graph.update(extra_iterations=2)
         self.counters.timings_s["optimisation"] += time.perf_counter() - t0
@@ -282,10 +299,15 @@ class SlamPipeline:
         self._keyframes.append(_Keyframe(node, scan_index, stamp, np.asarray(odom, float), oriented, points_laser, cov))
 
     def _rebuild_reference(self) -> None:
-        """Local map of the recent keyframes, in the newest keyframe's frame."""
-        recent = self._keyframes[-self.config.scan_matching.submap_keyframes:]
-        anchor = self._graph.pose(recent[-1].node)
-        poses = np.array([between(anchor, self._graph.pose(kf.node)) for kf in recent])
+        """Local map of the recent keyframes, in the newest keyframe's frame.
+
+        Placed by the sequential chain, not the global estimate: a loop closure
+        corrects the map globally but must not bend the local one.
+        """
+        n = self.config.scan_matching.submap_keyframes
+        recent = self._keyframes[-n:]
+        chain = self._chain[-len(recent):]
+        poses = np.array([between(chain[-1], c) for c in chain])
         ref = assemble_reference(poses, [kf.scan for kf in recent], 0.5 * self.config.scan_matching.voxel_m)
         self._reference = ref if ref.size >= self._icp.min_inliers else None
 
@@ -304,6 +326,7 @@ class SlamPipeline:
             "scan_matching": {
                 "ok": c.matches_ok, "failed": c.matches_failed,
                 "recovered": c.matches_recovered, "degenerate": c.degenerate_matches,
+                "basin_refined": c.matches_basin,
             },
             "optimiser": {
                 "factors": len(g.records) + (1 if g.size else 0),
