@@ -84,7 +84,7 @@ class SlamPipeline:
         self._calibration = OdometryCalibrator()
         self._wheels = None                      # raw wheel/IMU integrator, made on first use
         self._pending: deque[LaserScan] = deque()
-        self._graph = PoseGraph()
+        self._graph = PoseGraph(cauchy_scale=c.loop_closure.cauchy_scale)
         self._keyframes: list[_Keyframe] = []
         self._scan_stamps: list[float] = []
         self._scan_kf: list[int] = []            # keyframe node each processed scan hangs from
