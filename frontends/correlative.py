@@ -55,11 +55,18 @@ class CorrelativeResult:
     runner_up: float   # best score at a pose away from the best (ambiguity)
 
 
+def coarse_grid(grid: LikelihoodGrid, coarse_factor: int) -> np.ndarray:
+    """Max-pooled likelihood values (same lattice), an upper bound of any pose within the pooling."""
+    return maximum_filter(grid.values, size=coarse_factor, mode="constant")
+
+
 def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, window_theta_rad: float,
-           step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4, max_points: int = 100) -> CorrelativeResult:
+           step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4, max_points: int = 100,
+           coarse: np.ndarray | None = None) -> CorrelativeResult:
     """Best pose of source points (n, 2) within guess ± window, on the grid's lattice.
 
     All rotations and coarse translations are scored in one vectorised gather.
+    ``coarse`` may pass a precomputed ``coarse_grid(grid, coarse_factor)``.
     """
     guess = np.asarray(guess, float)
     src = source[:: max(1, int(np.ceil(source.shape[0] / max_points)))]
@@ -67,7 +74,8 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     thetas = guess[2] + np.arange(-window_theta_rad, window_theta_rad + 1e-9, step_theta_rad)
     half = int(np.ceil(window_xy_m / res))
     # Coarse: max-pooled likelihood, so no fine optimum is missed
-    coarse = maximum_filter(grid.values, size=coarse_factor, mode="constant")
+    if coarse is None:
+        coarse = coarse_grid(grid, coarse_factor)
     steps = np.arange(-half, half + 1, coarse_factor)
     dx, dy = (a.ravel() for a in np.meshgrid(steps, steps, indexing="xy"))
     cx, cy = _cells(src, thetas, guess[:2], grid)                          # (T, n)

@@ -92,6 +92,8 @@ class LoopClosure(_Strict):
     min_window_m: float = Field(0.3, gt=0, description="smallest correlative search half-width")
     icp_basin_m: float = Field(0.4, gt=0, description="within this uncertainty ICP alone is trusted to converge")
     icp_basin_rad: float = Field(0.12, gt=0)
+    icp_first_m: float = Field(1.0, gt=0, description="up to this uncertainty ICP from the estimate is tried first")
+    icp_first_rad: float = Field(0.2, gt=0)
     skip_after_loop: int = Field(1, ge=1, description="keyframes to wait after an accepted loop before the next search")
     max_window_m: float = Field(10.0, gt=0)
     max_window_rad: float = Field(0.8, gt=0)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from frontends.correlative import build_likelihood_grid, search
+from frontends.correlative import build_likelihood_grid, coarse_grid, search
 from frontends.errors import DegenerateMatch
 from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum
 from frontends.pose2d import between, compose, invert, transform_points, wrap_angle
@@ -108,50 +108,74 @@ class LoopCloser:
         sig_xy, sig_th = (float(v[0]) for v in self._relative_sigma(j, k, drift_var, d))
         win_xy = float(np.clip(3.0 * sig_xy, cfg.min_window_m, cfg.max_window_m))
         win_th = float(np.clip(3.0 * sig_th, np.radians(3.0), cfg.max_window_rad))
-        start = guess
-        reference, grid, conditioning = self._local_maps[j]
+        reference, _, conditioning = self._local_maps[j]
         wide = win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad
-        if wide:
+        if wide and conditioning < cfg.min_conditioning:
             # A wide search in a map that does not pin down both axes (a corridor) aliases
-            if conditioning < cfg.min_conditioning:
-                self.last_reason = f"map conditioning {conditioning:.3f}"
-                self.counters.ill_conditioned += 1
-                return None
+            self.last_reason = f"map conditioning {conditioning:.3f}"
+            self.counters.ill_conditioned += 1
+            return None
+        res = None
+        if win_xy <= cfg.icp_first_m and win_th <= cfg.icp_first_rad:
+            # Moderate uncertainty: ICP from the estimate first; the correlative search only if it fails
+            res = self._refine(source, reference, guess, wide)
+            if res is not None and wide:
+                moved = res.pose - guess
+                if np.hypot(moved[0], moved[1]) > 0.5 * win_xy or abs(wrap_angle(moved[2])) > 0.5 * win_th:
+                    res = None
+        if res is None and wide:
             if win_xy > 1.5 and k - self._last_wide_search < cfg.wide_search_every:
                 self.last_reason = "rate-limited"
                 return None
             if win_xy > 1.5:
                 self._last_wide_search = k
-            if grid is None:
-                # cells beyond the map score 0 either way, so a small margin suffices
-                grid = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=1.0)
-                self._local_maps[j] = (reference, grid, conditioning)
             far = win_xy > 1.5
+            grid, coarse = self._grids(j, ref_pts, 8 if far else 4)
             corr = search(source, grid, guess, win_xy, win_th, coarse_factor=8 if far else 4,
-                          step_theta_rad=np.radians(2.0 if far else 1.0))
+                          step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse)
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
                 self.last_reason = f"correlative score {corr.score:.2f} runner-up {corr.runner_up:.2f}"
                 self.counters.rejected += 1
                 return None
-            start = corr.pose
-        try:
-            res = match(source, reference, start, self.icp)
-            res = recover_from_local_minimum(source, reference, res, self.icp,
-                                             quality_threshold_m2=(0.5 * cfg.max_rmse_m) ** 2,
-                                             offset_m=0.25, offset_rad=0.1)
-        except DegenerateMatch as exc:
-            self.last_reason = f"icp: {exc}"
-            self.counters.rejected += 1
-            return None
-        if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate
-                or (wide and _conditioning(res.information[:2, :2]) < cfg.min_conditioning)):
-            self.last_reason = (f"icp inliers {res.inlier_ratio:.2f} rmse {res.rmse_m:.3f} "
-                                f"cond {_conditioning(res.information[:2, :2]):.3f}")
+            res = self._refine(source, reference, corr.pose, wide)
+        elif res is None and not wide:
+            res = self._refine(source, reference, guess, wide)
+        if res is None:
             self.counters.rejected += 1
             return None
         self.counters.verified += 1
         cov = res.covariance * self.inflation
         return LoopMatch(j, k, res.pose, cov, guess, res)
+
+    def _refine(self, source, reference, start, wide: bool) -> IcpResult | None:
+        """ICP (with seed 003's recovery) from ``start``; None unless the match passes the quality gates."""
+        cfg = self.cfg
+        try:
+            res = match(source, reference, start, self.icp)
+            res = recover_from_local_minimum(source, reference, res, self.icp,
+                                             quality_threshold_m2=cfg.max_rmse_m ** 2,
+                                             offset_m=0.25, offset_rad=0.1)
+        except DegenerateMatch as exc:
+            self.last_reason = f"icp: {exc}"
+            return None
+        cond = _conditioning(res.information[:2, :2])
+        if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate
+                or (wide and cond < cfg.min_conditioning)):
+            self.last_reason = f"icp inliers {res.inlier_ratio:.2f} rmse {res.rmse_m:.3f} cond {cond:.3f}"
+            return None
+        return res
+
+    def _grids(self, j: int, ref_pts: np.ndarray, coarse_factor: int):
+        """Likelihood grid of j's local map and its max-pooled coarse version (both cached)."""
+        reference, grids, conditioning = self._local_maps[j]
+        grids = dict(grids or {})
+        if "fine" not in grids:
+            # cells beyond the map score 0 either way, so a small margin suffices
+            grids["fine"] = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=1.0)
+        if coarse_factor not in grids:
+            grids[coarse_factor] = coarse_grid(grids["fine"], coarse_factor)
+        self._local_maps[j] = (reference, grids, conditioning)
+        return grids["fine"], grids[coarse_factor]
 
     def _local_points(self, j: int, k: int, chain: np.ndarray, scans: list[OrientedScan]):
         """Points of j's neighbouring keyframes in j's frame (cached with their kd-tree)."""
