@@ -59,7 +59,8 @@ class OccupancyGrid:
         if not (np.isfinite(self.resolution_m) and self.resolution_m > 0):
             raise OccupancyError(f"resolution_m must be > 0, got {self.resolution_m!r}")
         object.__setattr__(self, "log_odds", lo)
-        object.__setattr__(self, "origin_xy", origin)
+        # a multiple of the resolution; rounding keeps 0.05 * k from printing as -20.200000000000003
+        object.__setattr__(self, "origin_xy", np.round(origin, 9))
         object.__setattr__(self, "resolution_m", float(self.resolution_m))
 
     @property
