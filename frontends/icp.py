@@ -110,8 +110,8 @@ class IcpParams:
     range_sigma_m: float = 0.02
     metric: IcpMetric = IcpMetric.point_to_line
     huber_m: float = 0.05
-    tolerance_m: float = 1e-4
-    tolerance_rad: float = 1e-5
+    tolerance_m: float = 5e-4
+    tolerance_rad: float = 1e-4
     min_inliers: int = 20
     degenerate_ratio: float = 1e-3
 

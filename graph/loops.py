@@ -58,6 +58,7 @@ class LoopCloser:
         self._last: LoopMatch | None = None
         self._local_maps: dict[int, tuple] = {}   # j -> (reference cloud, likelihood grid or None, conditioning)
         self._last_wide_search = -10**9
+        self._last_failure = -10**9
         self.last_reason = ""                     # why the last verification failed (diagnostics)
 
     def propose(self, k: int, poses: np.ndarray, path_m: np.ndarray, drift_var: np.ndarray) -> int | None:
@@ -67,6 +68,8 @@ class LoopCloser:
         drift_var (n, 2) accumulated chain variance (m^2, rad^2).
         """
         if self._last is not None and k - self._last.k < self.cfg.skip_after_loop:
+            return None
+        if k - self._last_failure < self.cfg.retry_after_failure:
             return None
         eligible = np.flatnonzero(path_m[: k + 1] <= path_m[k] - self.cfg.min_path_m)
         if eligible.size == 0:
@@ -94,6 +97,14 @@ class LoopCloser:
 
     def verify(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
                scans: list[OrientedScan], source: np.ndarray) -> LoopMatch | None:
+        """Verify the candidate (see ``_verify``), remembering failures to pace the next attempts."""
+        found = self._verify(j, k, poses, chain, drift_var, scans, source)
+        if found is None:
+            self._last_failure = k
+        return found
+
+    def _verify(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
+                scans: list[OrientedScan], source: np.ndarray) -> LoopMatch | None:
         """Match keyframe k's points against j's local map; None when the match is not convincing.
 
         poses (n, 3) global estimates (for the guess); chain (n, 3) poses composed
