@@ -106,12 +106,20 @@ def share_weighted_quality(result) -> float:
 
 def test_recovery_fixes_a_bad_initial_guess():
     source, reference = recovery_scene()
-    # 0.35 m and 23 degrees off: ICP alone settles in a wrong basin (found by a seeded search)
-    guess = ROOM_TRUTH + np.array([0.35, -0.02, 0.40])
     params = IcpParams()
-    alone = match(source, reference, guess, params)
-    assert pose_error(alone.pose, ROOM_TRUTH)[0] > 0.1
-    assert alone.quality > RECOVERY["quality_threshold_m2"]
+    # Search seeded guesses 0.3-0.5 m and 15-25 degrees off for one where ICP alone settles
+    # in a wrong basin with a poor quality index: the case seed 003's recovery is for
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        offset = np.array([*rng.uniform(-0.5, 0.5, 2), rng.choice([-1, 1]) * rng.uniform(0.26, 0.44)])
+        try:
+            alone = match(source, reference, ROOM_TRUTH + offset, params)
+        except DegenerateMatch:
+            continue
+        if pose_error(alone.pose, ROOM_TRUTH)[0] > 0.1 and alone.quality > RECOVERY["quality_threshold_m2"]:
+            break
+    else:
+        pytest.fail("no guess found where ICP alone fails; the scene no longer exercises recovery")
     recovered = recover_from_local_minimum(source, reference, alone, params, **RECOVERY)
     dist_m, angle_deg = pose_error(recovered.pose, ROOM_TRUTH)
     assert dist_m < 0.01 and angle_deg < 0.2
