@@ -62,11 +62,14 @@ def coarse_grid(grid: LikelihoodGrid, coarse_factor: int) -> np.ndarray:
 
 def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, window_theta_rad: float,
            step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4, max_points: int = 100,
-           coarse: np.ndarray | None = None) -> CorrelativeResult:
+           coarse: np.ndarray | None = None, top_k: int = 8,
+           ambiguity_m: float = 1.0, ambiguity_rad: float = np.radians(10.0)) -> CorrelativeResult:
     """Best pose of source points (n, 2) within guess ± window, on the grid's lattice.
 
     All rotations and coarse translations are scored in one vectorised gather.
     ``coarse`` may pass a precomputed ``coarse_grid(grid, coarse_factor)``.
+    The runner-up is the best refined candidate at least ``ambiguity_m`` or
+    ``ambiguity_rad`` away from the winner: a second, distinct explanation.
     """
     guess = np.asarray(guess, float)
     src = source[:: max(1, int(np.ceil(source.shape[0] / max_points)))]
@@ -80,7 +83,7 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     dx, dy = (a.ravel() for a in np.meshgrid(steps, steps, indexing="xy"))
     cx, cy = _cells(src, thetas, guess[:2], grid)                          # (T, n)
     scores = _score(coarse, cx[:, None, :] + dx[None, :, None], cy[:, None, :] + dy[None, :, None])  # (T, K)
-    order = np.argsort(scores, axis=None)[::-1][:4]
+    order = np.argsort(scores, axis=None)[::-1][:top_k]
     # Fine: full-resolution lattice around the best coarse cells, half-step rotations
     r = coarse_factor // 2
     fo = np.arange(-r, r + 1)
@@ -100,7 +103,7 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     # Ambiguity: the best refined candidate clearly away from the winner
     runner = 0.0
     for s_, p_ in results[1:]:
-        if np.hypot(*(p_[:2] - top_pose[:2])) > 0.3 or abs(p_[2] - top_pose[2]) > np.radians(5):
+        if np.hypot(*(p_[:2] - top_pose[:2])) > ambiguity_m or abs(p_[2] - top_pose[2]) > ambiguity_rad:
             runner = s_
             break
     return CorrelativeResult(top_pose, top_score, runner)

@@ -12,7 +12,7 @@ both closes), so a single wrong match cannot bend the map.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -34,6 +34,7 @@ class LoopMatch:
     covariance: np.ndarray    # (3, 3) in j's frame, (x, y, theta)
     guess: np.ndarray         # (3,) what the estimate said before
     icp: IcpResult
+    in_gate: bool = True      # the correction is within the estimate's uncertainty
 
 
 @dataclass
@@ -213,8 +214,10 @@ class LoopCloser:
         prior = np.diag([sig_xy ** 2, sig_xy ** 2, sig_th ** 2]) + m.covariance
         maha = float(err @ np.linalg.solve(prior, err))
         big = np.hypot(err[0], err[1]) > self.cfg.confirm_m or abs(err[2]) > self.cfg.confirm_rad
-        if maha <= self.cfg.gate_chi2 and not big:
+        in_gate = maha <= self.cfg.gate_chi2
+        if in_gate and not big:
             return self._accept([m])
+        m = replace(m, in_gate=in_gate)
         # Large correction: wait for a second loop whose cycle with this one closes
         for p in reversed(self._pending):
             if self._consistent(p, m, poses):
@@ -227,8 +230,11 @@ class LoopCloser:
 
     def _consistent(self, a: LoopMatch, b: LoopMatch, poses: np.ndarray) -> bool:
         """Cycle j_a -> k_a -> k_b -> j_b -> j_a through both loops and two short chains."""
-        # independent evidence only: a second match against the same local map repeats its aliasing
-        if a.k == b.k or a.j == b.j:
+        if a.k == b.k:
+            return False
+        # A loop that contradicts the estimate's own uncertainty needs independent evidence:
+        # a second match against the same local map would repeat its aliasing
+        if a.j == b.j and not (a.in_gate and b.in_gate):
             return False
         cycle = compose(compose(compose(a.measurement, between(poses[a.k], poses[b.k])), invert(b.measurement)),
                         between(poses[b.j], poses[a.j]))
