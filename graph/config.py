@@ -87,6 +87,7 @@ class LoopClosure(_Strict):
     min_path_m: float = Field(6.0, gt=0, description="only keyframes at least this far back along the path")
     search_radius_m: float = Field(3.0, gt=0, description="candidate keyframes within this of the estimate")
     local_map_keyframes: int = Field(5, ge=0, description="keyframes each side of the candidate in its local map")
+    wide_local_map_keyframes: int = Field(15, ge=0, description="the same, for searches wider than 1.5 m")
     min_inlier_ratio: float = Field(0.4, ge=0, le=1)
     max_rmse_m: float = Field(0.03, gt=0)
     min_window_m: float = Field(0.3, gt=0, description="smallest correlative search half-width")

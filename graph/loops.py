@@ -57,7 +57,7 @@ class LoopCloser:
         self.counters = LoopCounters()
         self._pending: list[LoopMatch] = []
         self._last: LoopMatch | None = None
-        self._local_maps: dict[int, tuple] = {}   # j -> (reference cloud, likelihood grid or None, conditioning)
+        self._local_maps: dict[tuple, tuple] = {}   # (j, half) -> (reference, grids or None, conditioning)
         self._last_wide_search = -10**9
         self._last_failure = -10**9
         self.last_reason = ""                     # why the last verification failed (diagnostics)
@@ -112,15 +112,18 @@ class LoopCloser:
         from sequential edges only (for placing j's neighbours consistently).
         """
         cfg = self.cfg
-        ref_pts = self._local_points(j, k, chain, scans)
-        if ref_pts is None:
-            return None
         guess = between(poses[j], poses[k])
         d = float(np.hypot(guess[0], guess[1]))
         sig_xy, sig_th = (float(v[0]) for v in self._relative_sigma(j, k, drift_var, d))
         win_xy = float(np.clip(3.0 * sig_xy, cfg.min_window_m, cfg.max_window_m))
         win_th = float(np.clip(3.0 * sig_th, np.radians(3.0), cfg.max_window_rad))
-        reference, _, conditioning = self._local_maps[j]
+        # far searches need a bigger map to be discriminative (a corridor is seen far ahead)
+        half = cfg.wide_local_map_keyframes if win_xy > 1.5 else cfg.local_map_keyframes
+        key = (j, half)
+        ref_pts = self._local_points(key, k, chain, scans)
+        if ref_pts is None:
+            return None
+        reference, _, conditioning = self._local_maps[key]
         wide = win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad
         if wide and conditioning < cfg.min_conditioning:
             # A wide search in a map that does not pin down both axes (a corridor) aliases
@@ -142,7 +145,7 @@ class LoopCloser:
             if win_xy > 1.5:
                 self._last_wide_search = k
             far = win_xy > 1.5
-            grid, coarse = self._grids(j, ref_pts, 8 if far else 4)
+            grid, coarse = self._grids(key, ref_pts, 8 if far else 4)
             corr = search(source, grid, guess, win_xy, win_th, coarse_factor=8 if far else 4,
                           step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse)
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
@@ -177,32 +180,33 @@ class LoopCloser:
             return None
         return res
 
-    def _grids(self, j: int, ref_pts: np.ndarray, coarse_factor: int):
-        """Likelihood grid of j's local map and its max-pooled coarse version (both cached)."""
-        reference, grids, conditioning = self._local_maps[j]
+    def _grids(self, key: tuple, ref_pts: np.ndarray, coarse_factor: int):
+        """Likelihood grid of a local map and its max-pooled coarse version (both cached)."""
+        reference, grids, conditioning = self._local_maps[key]
         grids = dict(grids or {})
         if "fine" not in grids:
             # cells beyond the map score 0 either way, so a small margin suffices
             grids["fine"] = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=1.0)
         if coarse_factor not in grids:
             grids[coarse_factor] = coarse_grid(grids["fine"], coarse_factor)
-        self._local_maps[j] = (reference, grids, conditioning)
+        self._local_maps[key] = (reference, grids, conditioning)
         return grids["fine"], grids[coarse_factor]
 
-    def _local_points(self, j: int, k: int, chain: np.ndarray, scans: list[OrientedScan]):
-        """Points of j's neighbouring keyframes in j's frame (cached with their kd-tree)."""
-        lo = max(0, j - self.cfg.local_map_keyframes)
-        hi = min(len(scans), j + self.cfg.local_map_keyframes + 1, k - 1)
+    def _local_points(self, key: tuple, k: int, chain: np.ndarray, scans: list[OrientedScan]):
+        """Points of keyframe j's neighbours (j ± half) in j's frame, cached with their kd-tree."""
+        j, half = key
+        lo = max(0, j - half)
+        hi = min(len(scans), j + half + 1, k - 1)
         if hi <= lo:
             return None
-        if j in self._local_maps:
-            return self._local_maps[j][0].points
+        if key in self._local_maps:
+            return self._local_maps[key][0].points
         rel = np.array([between(chain[j], chain[i]) for i in range(lo, hi)])
         reference = assemble_reference(rel, scans[lo:hi], 0.025)
         if reference.size < 3 * self.icp.min_inliers:
             return None
         n = reference.normals[reference.planar]
-        self._local_maps[j] = (reference, None, _conditioning(n.T @ n))
+        self._local_maps[key] = (reference, None, _conditioning(n.T @ n))
         return reference.points
 
     def gate(self, m: LoopMatch, poses: np.ndarray, drift_var: np.ndarray) -> list[LoopMatch]:
