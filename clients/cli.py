@@ -1,7 +1,8 @@
-"""The ``cairn`` command: ``cairn serve``, ``cairn replay`` and ``cairn evaluate``.
+"""The ``cairn`` command: ``cairn serve``, ``cairn replay``, ``cairn evaluate`` and ``cairn bench slam``.
 
-Each subcommand is a pure function (``serve``, ``replay``, ``evaluate``) plus a thin adapter
-that turns parsed flags into its arguments and prints the outcome.
+Each subcommand is a pure function (``serve``, ``replay``, ``evaluate``,
+:func:`clients.bench_slam.bench_slam`) plus a thin adapter that turns parsed flags into its
+arguments and prints the outcome.
 """
 from __future__ import annotations
 
@@ -152,6 +153,51 @@ def _evaluate_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_slam_command(args: argparse.Namespace) -> int:
+    # Imported here: the bench code loads only for this command
+    from clients.bench_slam import bench_slam
+
+    report = bench_slam(shared=args.shared, buildings=args.buildings, levels=args.levels, seeds=args.seeds,
+                        config=parse_config(args.config), via_http=args.via_http, out_dir=args.out,
+                        jobs=args.jobs, max_scans=args.max_scans,
+                        emit=lambda line: print(line, flush=True))
+    print(json.dumps(report))
+    return 0
+
+
+def _add_bench_commands(commands) -> None:
+    """``cairn bench slam`` (and room for more benchmarks beside it)."""
+    bench = commands.add_parser("bench", help="benchmarks on the shared logs (slam)")
+    benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    p = benches.add_parser(
+        "slam", help="replay noisy shared logs through the pipeline and score them with score.py",
+        description="For each building, noise level and seed: make the noisy log and reference with "
+                    "SHARED/bench/noisy_odometry.py (cached in --out), replay it through a fresh pipeline "
+                    "in this process (or a running server with --via-http), score the estimate with "
+                    "SHARED/bench/score.py, and print a row per run, a summary per building and level, "
+                    "and last one JSON object with everything. Timing figures (wall s, scans/s, the "
+                    "split) are only meaningful with --jobs 1.")
+    p.add_argument("--shared", default=None, metavar="PATH",
+                   help="the shared folder with bench/ and data/carmen/ (default: ../shared beside the checkout)")
+    p.add_argument("--buildings", type=_name_list, default=["intel", "aces"], metavar="B,B",
+                   help="logs SHARED/data/carmen/{B}-corrected.log.gz (default intel,aces)")
+    p.add_argument("--levels", type=_name_list, default=["medium", "high"], metavar="L,L",
+                   help="noisy_odometry.py --level values (default medium,high)")
+    p.add_argument("--seeds", type=_int_list, default=[1, 2, 3], metavar="S,S",
+                   help="noisy_odometry.py --seed values (default 1,2,3)")
+    p.add_argument("--config", default=None, metavar="JSON_OR_PATH",
+                   help="session config, JSON or file (default: the defaults)")
+    p.add_argument("--via-http", default=None, metavar="URL",
+                   help="replay through the server at URL instead of in-process")
+    p.add_argument("--out", default="bench-out", metavar="DIR",
+                   help="noisy logs, references and estimates go here (default ./bench-out)")
+    p.add_argument("--jobs", type=_positive_int, default=1, metavar="N",
+                   help="runs in parallel processes (default 1); timings are only meaningful with 1")
+    p.add_argument("--max-scans", type=_positive_int, default=None, metavar="N",
+                   help="replay only the first N scans of each log (scored on those; coverage says how many)")
+    p.set_defaults(run=_bench_slam_command)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cairn", description="Factor-graph 2D laser SLAM served over HTTP.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -197,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw trajectories, APE and AAE over time (needs the 'plot' extra: matplotlib)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(run=_evaluate_command)
+
+    _add_bench_commands(commands)
     return parser
 
 
@@ -207,12 +255,27 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _name_list(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"a comma-separated list, got {text!r}")
+    return names
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(t) for t in _name_list(text)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"comma-separated integers, got {text!r}") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
     except (CairnError, OSError) as e:
-        print(f"cairn {args.command}: error: {e}", file=sys.stderr)
+        command = " ".join(filter(None, [args.command, getattr(args, "bench", None)]))
+        print(f"cairn {command}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130

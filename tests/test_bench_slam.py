@@ -1,0 +1,123 @@
+"""``cairn bench slam``: runner, table and JSON on simulated logs; the referee path on the shared logs.
+
+The runner takes (log, reference) cases and a pluggable scorer, so the simulator's
+runs are scored by clients.evaluate here; ``score.py`` itself is exercised only when
+../shared is present.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.bench_slam import (BenchCase, evaluate_scorer, format_summary, referee_scorer, report_dict,
+                                run_bench, table_header, table_row)
+from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
+from clients.cli import main
+from clients.sim import l_shaped_floor, simulate_run
+from graph.exports import write_tum_trajectory
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED = REPO_ROOT.parent / "shared"
+SIM_MAX_RANGE_M = 30.0
+
+
+def sim_case(tmp_path: Path, seed: int, n_scans: int = 120) -> tuple[BenchCase, Path]:
+    """A simulated drive as a CARMEN log plus its true poses as the TUM reference; and the odometry as TUM."""
+    run = simulate_run(l_shaped_floor(), n_scans, np.random.default_rng(seed), "medium",
+                       scan_period_s=0.5, max_range_m=SIM_MAX_RANGE_M)
+    case = BenchCase("sim", "medium", seed, tmp_path / f"sim-{seed}.log", tmp_path / f"sim-{seed}.tum")
+    write_carmen_log(case.log_path, [
+        CarmenScan(stamp=float(t), ranges=scan.ranges, odom=odom, reference=true)
+        for t, scan, odom, true in zip(run.stamps, run.scans, run.odom_poses, run.true_poses)])
+    write_tum_trajectory(case.ref_path, run.stamps, run.true_poses)
+    odometry_path = tmp_path / f"sim-{seed}.odom.tum"
+    write_tum_trajectory(odometry_path, run.stamps, run.odom_poses)
+    return case, odometry_path
+
+
+def test_runner_table_and_json_on_simulated_runs(tmp_path):
+    cases, odometry = zip(*(sim_case(tmp_path, seed) for seed in (1, 2)))
+    rows = []
+    results = run_bench(cases, tmp_path / "out", evaluate_scorer, on_result=lambda r: rows.append(table_row(r)))
+    report = report_dict(results, {"scorer": "clients.evaluate"})
+    text = "\n".join([table_header(), *rows, format_summary(report["summary"]), json.dumps(report)])
+    print(text)
+
+    assert len(rows) == 2 and rows[0].split()[:3] == ["sim", "medium", "1"], rows
+    parsed = json.loads(text.splitlines()[-1])
+    assert [(r["building"], r["seed"]) for r in parsed["runs"]] == [("sim", 1), ("sim", 2)]
+    for run, odom_path, case in zip(parsed["runs"], odometry, cases):
+        scores = run["scores"]
+        assert {"ate_rmse", "rpe1_t", "rpe1_r", "final_t", "coverage"} <= scores.keys()
+        assert scores["coverage"] == 1.0 and run["scans"] == 120
+        odometry_ate = evaluate_scorer(case.ref_path, odom_path)["ate_rmse"]
+        # scan matching on clean simulated walls: centimetres, against odometry's decimetres
+        assert scores["ate_rmse"] < 0.25 * odometry_ate, (scores["ate_rmse"], odometry_ate)
+        split = run["time_split_s"]
+        assert set(split) == {"scan_matching", "loop_search", "optimisation", "other"}
+        assert sum(split.values()) == pytest.approx(run["wall_s"], abs=0.01)
+        assert run["scans_per_s"] == pytest.approx(run["scans"] / run["wall_s"], rel=0.01)
+        assert {"accepted", "rejected"} <= run["loop_closures"].keys()
+
+    (group,) = parsed["summary"]
+    assert group["seeds"] == [1, 2] and group["ate_ratio"]["1"] == 1.0
+    runs = parsed["runs"]
+    assert group["mean"]["ate_rmse"] == pytest.approx(np.mean([r["scores"]["ate_rmse"] for r in runs]))
+    assert group["ate_ratio"]["2"] == pytest.approx(runs[1]["scores"]["ate_rmse"] / runs[0]["scores"]["ate_rmse"])
+
+
+def test_parallel_runs_give_the_same_estimates(tmp_path):
+    cases = [sim_case(tmp_path, seed, n_scans=60)[0] for seed in (3, 4)]
+    serial = run_bench(cases, tmp_path / "serial", evaluate_scorer, max_scans=40)
+    parallel = run_bench(cases, tmp_path / "parallel", evaluate_scorer, max_scans=40, jobs=2)
+    for a, b in zip(serial, parallel):
+        assert a.case == b.case and a.scans == b.scans == 40
+        assert a.scores == b.scores   # the pipeline is deterministic
+
+
+def test_replay_through_a_running_server(live_server, tmp_path):
+    case, odometry_path = sim_case(tmp_path, seed=5, n_scans=60)
+    (result,) = run_bench([case], tmp_path / "out", evaluate_scorer, via_http=live_server.url)
+    assert result.scans == 60 and result.scores["coverage"] == 1.0
+    assert result.scores["ate_rmse"] < 0.25 * evaluate_scorer(case.ref_path, odometry_path)["ate_rmse"]
+    # the split comes from the server's pipeline status
+    assert result.split_s["scan_matching"] > 0 and result.split_s["other"] >= 0
+
+
+def test_missing_shared_folder_is_a_clear_error(tmp_path, capsys):
+    assert main(["bench", "slam", "--shared", str(tmp_path / "absent"), "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "cairn bench slam: error:" in err and "--shared" in err, err
+
+
+@pytest.mark.skipif(not (SHARED / "bench" / "score.py").is_file(), reason=f"no shared folder at {SHARED}")
+def test_the_command_scores_the_first_scans_of_intel_with_the_referee(tmp_path, capsys):
+    out = tmp_path / "bench"
+    code = main(["bench", "slam", "--shared", str(SHARED), "--buildings", "intel", "--levels", "medium",
+                 "--seeds", "1", "--max-scans", "100", "--out", str(out)])
+    printed = capsys.readouterr().out
+    print(printed)
+    assert code == 0
+    lines = printed.strip().splitlines()
+    assert any(line.split()[:4] == ["intel", "medium", "1", "100"] for line in lines), printed
+    report = json.loads(lines[-1])
+    (run,) = report["runs"]
+    scores = run["scores"]
+    assert scores["poses"] == 910 and math.isclose(scores["coverage"], 100 / 910)
+    # against the log's own odometry over the same scans (ATE about 2.8 m)
+    head = read_carmen_log(out / "intel-medium-1.log").head(100)
+    odometry_path = tmp_path / "odometry.tum"
+    write_tum_trajectory(odometry_path, head.stamps, head.odometry)
+    odometry = referee_scorer(SHARED)(out / "intel-medium-1.tum", odometry_path)
+    assert scores["ate_rmse"] < 0.1 * odometry["ate_rmse"], (scores, odometry)
+    assert scores["rpe1_t"] < 0.5 * odometry["rpe1_t"], (scores, odometry)
+
+    # clients.evaluate's figures agree with the referee's on the same files
+    ref, est = out / "intel-medium-1.tum", out / "intel-medium-1.est.tum"
+    ours, referee = evaluate_scorer(ref, est), referee_scorer(SHARED)(ref, est)
+    for key in ("coverage", "ate_rmse", "ate_rot", "rpe1_t", "rpe1_r", "rpe10_t", "final_t", "final_r"):
+        assert ours[key] == pytest.approx(referee[key], rel=1e-4, abs=1e-5), key
