@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -49,6 +50,20 @@ def start_to_end_frame(delta, cov_start) -> np.ndarray:
     return a @ cov_start @ a.T
 
 
+class PoseUncertainty(NamedTuple):
+    """Uncertainty of an odometry pose: covariance (3, 3) in the odom frame, and, when an
+    integrator produced it, the cumulative transition Jacobian d pose / d pose_0 (3, 3).
+
+    With the transition, the noise added between two poses a and b is exact to
+    first order: Q_ab = P_b - Phi P_a Phi^T with Phi = T_b T_a^-1, whereas the
+    bare difference P_b - P_a is not even positive definite once heading
+    uncertainty has been turned into position uncertainty.
+    """
+
+    covariance: np.ndarray
+    transition: np.ndarray | None = None
+
+
 class OdometryBuffer:
     """Time-ordered odometry poses, interpolated at arbitrary stamps.
 
@@ -58,7 +73,7 @@ class OdometryBuffer:
     def __init__(self, keep_s: float = 120.0):
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
-        self._covs: list[np.ndarray | None] = []
+        self._covs: list[PoseUncertainty | None] = []
         self._keep_s = keep_s
 
     def __len__(self) -> int:
@@ -68,18 +83,23 @@ class OdometryBuffer:
     def latest_stamp(self) -> float | None:
         return self._stamps[-1] if self._stamps else None
 
-    def add(self, stamp: float, pose, covariance=None) -> None:
+    def add(self, stamp: float, pose, covariance=None, transition=None) -> None:
+        """odom2base (3,) at ``stamp``; covariance (3, 3) odom frame and transition (3, 3), both optional."""
         if self._stamps and stamp <= self._stamps[-1]:
             raise FrontendError(f"odometry stamp {stamp} not after {self._stamps[-1]}")
         self._stamps.append(float(stamp))
         self._poses.append(np.asarray(pose, dtype=float))
-        self._covs.append(None if covariance is None else np.asarray(covariance, dtype=float))
+        unc = None
+        if covariance is not None:
+            unc = PoseUncertainty(np.asarray(covariance, dtype=float),
+                                  None if transition is None else np.asarray(transition, dtype=float))
+        self._covs.append(unc)
 
     def covers(self, stamp: float) -> bool:
         return bool(self._stamps) and self._stamps[-1] >= stamp
 
-    def interpolate(self, stamp: float) -> tuple[np.ndarray, np.ndarray | None]:
-        """odom2base (3,) at ``stamp`` and the pose covariance there if the robot reported one.
+    def interpolate(self, stamp: float) -> tuple[np.ndarray, PoseUncertainty | None]:
+        """odom2base (3,) at ``stamp`` and the pose uncertainty there if the robot reported one.
 
         Linear in x, y and in the wrapped heading difference between the
         bracketing messages; held constant outside the buffered span.
@@ -100,8 +120,13 @@ class OdometryBuffer:
                          p0[1] + f * (p1[1] - p0[1]),
                          float(wrap_angle(p0[2] + f * wrap_angle(p1[2] - p0[2])))])
         c0, c1 = self._covs[i - 1], self._covs[i]
-        cov = None if c0 is None or c1 is None else c0 + f * (c1 - c0)
-        return pose, cov
+        if c0 is None or c1 is None:
+            return pose, None
+        cov = c0.covariance + f * (c1.covariance - c0.covariance)
+        tr = None
+        if c0.transition is not None and c1.transition is not None:
+            tr = c0.transition + f * (c1.transition - c0.transition)
+        return pose, PoseUncertainty(cov, tr)
 
     def prune(self, before_stamp: float) -> None:
         """Drop messages older than needed to interpolate at ``before_stamp``."""
@@ -110,18 +135,27 @@ class OdometryBuffer:
             del self._stamps[:cut], self._poses[:cut], self._covs[:cut]
 
 
-def increment_with_covariance(odom_a, cov_a, odom_b, cov_b, noise: AlphaNoise) -> tuple[np.ndarray, np.ndarray]:
+def increment_with_covariance(odom_a, unc_a, odom_b, unc_b, noise: AlphaNoise) -> tuple[np.ndarray, np.ndarray]:
     """Increment a2b (3,) between two odometry poses and its start-frame covariance.
 
-    When the robot reported pose covariances, the increment's covariance is
-    their growth rotated into the start frame (kept only if positive
-    definite); otherwise the motion-dependent alpha model.
+    unc_a, unc_b : PoseUncertainty, a (3, 3) covariance, or None.
+    When both poses carry uncertainty, the increment's covariance is the noise
+    added between them (exact with the integrator's transition Jacobians,
+    the bare covariance growth otherwise), rotated into the start frame and
+    kept only if positive definite; otherwise the motion-dependent alpha model.
     """
     delta = between(odom_a, odom_b)
-    if cov_a is not None and cov_b is not None:
+    if unc_a is not None and unc_b is not None:
+        unc_a, unc_b = (u if isinstance(u, PoseUncertainty) else PoseUncertainty(np.asarray(u, float))
+                        for u in (unc_a, unc_b))
+        if unc_a.transition is not None and unc_b.transition is not None:
+            phi = unc_b.transition @ np.linalg.inv(unc_a.transition)
+            added = unc_b.covariance - phi @ unc_a.covariance @ phi.T
+        else:
+            added = unc_b.covariance - unc_a.covariance
         c, s = np.cos(odom_a[2]), np.sin(odom_a[2])
         rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-        grown = rot @ (cov_b - cov_a) @ rot.T
+        grown = rot @ added @ rot.T
         grown = 0.5 * (grown + grown.T)
         if np.all(np.linalg.eigvalsh(grown) > 0):
             return delta, grown

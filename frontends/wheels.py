@@ -51,6 +51,7 @@ class OdometryOut(NamedTuple):
     stamp: float
     pose: np.ndarray
     covariance: np.ndarray
+    transition: np.ndarray    # (3, 3) cumulative d pose / d pose_0, so increments get exact noise
 
 
 class _Step(NamedTuple):
@@ -113,7 +114,8 @@ class WheelImuOdometry:
     def __init__(self, wheel_diameter_m: float, ticks_per_revolution: float, track_width_m: float,
                  sigma_wheel_frac: float = 0.02, sigma_wheel_floor_m: float = 0.0005,
                  sigma_yaw_rate_rad_s: float = 0.005, use_imu_yaw: bool = True,
-                 max_imu_lag_s: float = 0.5, tick_rollover: float | None = None):
+                 max_imu_lag_s: float = 0.5, tick_rollover: float | None = None,
+                 sigma_slip_frac: float = 0.0):
         for name, value in (("wheel_diameter_m", wheel_diameter_m), ("ticks_per_revolution", ticks_per_revolution),
                             ("track_width_m", track_width_m)):
             if not (math.isfinite(value) and value > 0):
@@ -125,6 +127,7 @@ class WheelImuOdometry:
         self.sigma_wheel_frac = float(sigma_wheel_frac)
         self.sigma_wheel_floor_m = float(sigma_wheel_floor_m)
         self.sigma_yaw_rate_rad_s = float(sigma_yaw_rate_rad_s)
+        self.sigma_slip_frac = float(sigma_slip_frac)
         self.use_imu_yaw = bool(use_imu_yaw)
         self.max_imu_lag_s = float(max_imu_lag_s)
         self.tick_rollover = tick_rollover
@@ -134,6 +137,7 @@ class WheelImuOdometry:
         self._imu_rates: list[float] = []
         self._pose = np.zeros(3)
         self._cov = np.zeros((3, 3))
+        self._phi = np.eye(3)                 # product of the steps' pose Jacobians
         self.steps_with_imu = 0
         self.steps_wheels_only = 0
 
@@ -142,7 +146,7 @@ class WheelImuOdometry:
         """From a :class:`graph.config.WheelConfig` (or anything with its fields)."""
         return cls(config.wheel_diameter_m, config.ticks_per_revolution, config.track_width_m,
                    config.sigma_wheel_frac, config.sigma_wheel_floor_m, config.sigma_yaw_rate_rad_s,
-                   config.use_imu_yaw)
+                   config.use_imu_yaw, sigma_slip_frac=config.sigma_slip_frac)
 
     # ------------------------------------------------------------------ input
     @property
@@ -171,7 +175,7 @@ class WheelImuOdometry:
             raise FrontendError(f"wheel message must be finite, got {(stamp, left, right)!r}")
         if self._last_wheels is None:
             self._last_wheels = (stamp, left, right)
-            return [OdometryOut(stamp, self._pose.copy(), self._cov.copy())]
+            return [OdometryOut(stamp, self._pose.copy(), self._cov.copy(), self._phi.copy())]
         t0, left0, right0 = self._last_wheels
         if stamp <= t0:
             raise FrontendError(f"wheel stamp {stamp} is not after {t0}")
@@ -213,7 +217,7 @@ class WheelImuOdometry:
                 # else: the IMU started after this step, or lags too far: wheels alone
             self._pending.popleft()
             self._integrate(step, dtheta_imu)
-            out.append(OdometryOut(step.t1, self._pose.copy(), self._cov.copy()))
+            out.append(OdometryOut(step.t1, self._pose.copy(), self._cov.copy(), self._phi.copy()))
         self._prune_imu()
         return out
 
@@ -246,8 +250,13 @@ class WheelImuOdometry:
             self.steps_wheels_only += 1
         f_pose, f_input = arc_jacobians(self._pose, distance, dtheta)
         self._pose = arc_step(self._pose, distance, dtheta)
-        cov = f_pose @ self._cov @ f_pose.T + f_input @ q_input @ f_input.T
+        # Lateral slip: a differential drive cannot move sideways, real wheels on real floors do
+        heading = self._pose[2] + 0.5 * dtheta
+        side = np.array([-math.sin(heading), math.cos(heading), 0.0])
+        slip = (self.sigma_slip_frac * abs(distance) + self.sigma_wheel_floor_m) ** 2 * np.outer(side, side)
+        cov = f_pose @ self._cov @ f_pose.T + f_input @ q_input @ f_input.T + slip
         self._cov = 0.5 * (cov + cov.T)
+        self._phi = f_pose @ self._phi
 
     def _prune_imu(self) -> None:
         """Forget IMU samples no future step can need (one before the next step's start stays)."""

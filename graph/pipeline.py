@@ -17,7 +17,8 @@ from frontends.calibration import OdometryCalibrator
 from frontends.errors import DegenerateMatch
 from frontends.fusion import covariance_intersection
 from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum, score_match
-from frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covariance, start_to_end_frame
+from frontends.odometry import (AlphaNoise, OdometryBuffer, PoseUncertainty, increment_with_covariance,
+                                start_to_end_frame)
 from frontends.pose2d import between, compose, transform_points, wrap_angle
 from frontends.scan import LaserScan
 from frontends.submap import OrientedScan, assemble_reference, orient_scan
@@ -39,7 +40,7 @@ class _Keyframe:
     odom: np.ndarray            # odom2base at the stamp
     scan: OrientedScan          # matching points with normals, base frame
     points_laser: np.ndarray    # (m, 2) all returned beams, laser frame (for maps)
-    odom_cov: np.ndarray | None = None
+    odom_cov: PoseUncertainty | None = None
 
 
 @dataclass
@@ -95,24 +96,28 @@ class SlamPipeline:
         self.counters = _Counters()
 
     # ------------------------------------------------------------------ input
-    def add_odometry(self, stamp: float, pose, covariance=None) -> None:
-        """odom2base (3,) at ``stamp``; covariance (3, 3) over x, y, theta or None."""
+    def add_odometry(self, stamp: float, pose, covariance=None, transition=None) -> None:
+        """odom2base (3,) at ``stamp``; covariance (3, 3) over x, y, theta or None.
+
+        ``transition`` (3, 3): an integrator's cumulative Jacobian, which makes
+        the increment covariance between two stamps exact (frontends.wheels).
+        """
         latest = self._odom.latest_stamp
         if latest is not None and stamp <= latest:
             raise OutOfOrder(f"odometry stamp {stamp} is not after {latest}")
-        self._odom.add(stamp, pose, covariance)
+        self._odom.add(stamp, pose, covariance, transition)
         self.counters.odometry_received += 1
         self._drain()
 
     def add_wheel_ticks(self, stamp: float, left_ticks: float, right_ticks: float) -> None:
         """Cumulative wheel encoder counts; integrated into odometry (seed 002 §3.1)."""
-        for t, pose, cov in self._wheel_odometry().add_wheels(stamp, left_ticks, right_ticks):
-            self.add_odometry(t, pose, cov)
+        for out in self._wheel_odometry().add_wheels(stamp, left_ticks, right_ticks):
+            self.add_odometry(out.stamp, out.pose, out.covariance, out.transition)
 
     def add_imu(self, stamp: float, yaw_rate: float) -> None:
         """IMU yaw rate, rad/s; its integral gives the heading change between wheel messages."""
-        for t, pose, cov in self._wheel_odometry().add_imu(stamp, yaw_rate):
-            self.add_odometry(t, pose, cov)
+        for out in self._wheel_odometry().add_imu(stamp, yaw_rate):
+            self.add_odometry(out.stamp, out.pose, out.covariance, out.transition)
 
     def _wheel_odometry(self):
         if self._wheels is None:
@@ -295,8 +300,8 @@ class SlamPipeline:
         return bool(np.hypot(delta[0], delta[1]) >= k.min_distance_m or abs(delta[2]) >= k.min_rotation_rad)
 
     def _add_keyframe(self, node, scan_index, stamp, odom, odom_cov, oriented, points_laser) -> None:
-        cov = None if odom_cov is None else np.asarray(odom_cov, float)
-        self._keyframes.append(_Keyframe(node, scan_index, stamp, np.asarray(odom, float), oriented, points_laser, cov))
+        self._keyframes.append(_Keyframe(node, scan_index, stamp, np.asarray(odom, float), oriented, points_laser,
+                                         odom_cov))
 
     def _rebuild_reference(self) -> None:
         """Local map of the recent keyframes, in the newest keyframe's frame.

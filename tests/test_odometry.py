@@ -48,7 +48,7 @@ def test_interpolation_takes_the_short_way_across_pi(t0, t1):
 def test_interpolated_covariance_and_stamp_order():
     covs = [np.diag([0.01, 0.01, 0.001]), np.diag([0.03, 0.05, 0.003])]
     buf = buffer_of([0.0, 1.0], [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], covs)
-    np.testing.assert_allclose(buf.interpolate(0.5)[1], np.diag([0.02, 0.03, 0.002]))
+    np.testing.assert_allclose(buf.interpolate(0.5)[1].covariance, np.diag([0.02, 0.03, 0.002]))
     with pytest.raises(FrontendError):
         buf.add(1.0, [2.0, 0.0, 0.0])
     with pytest.raises(FrontendError):
