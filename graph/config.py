@@ -70,6 +70,10 @@ class ScanMatching(_Strict):
     max_rmse_m: float = Field(0.08, gt=0, description="above it a match is rejected")
     basin_check_m: float = Field(0.1, gt=0, description="a match this far from the odometry guess is re-checked near it")
     basin_check_rad: float = Field(0.035, gt=0)
+    warm_start_sigma_rad: float = Field(
+        0.1, gt=0, description="odometry heading sigma above which a correlative warm start is tried too")
+    warm_start_max_m: float = Field(1.0, gt=0, description="largest half-width of the warm-start search")
+    warm_start_max_rad: float = Field(1.0, gt=0)
     covariance_inflation: float = Field(
         25.0, ge=1,
         description="variance factor on Censi's covariance: neighbouring beams' errors are correlated, "

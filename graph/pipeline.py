@@ -14,6 +14,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from frontends.calibration import OdometryCalibrator
+from frontends.correlative import build_likelihood_grid
+from frontends.correlative import search as correlative_search
 from frontends.errors import DegenerateMatch
 from frontends.fusion import covariance_intersection
 from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum, score_match
@@ -53,6 +55,7 @@ class _Counters:
     matches_failed: int = 0
     matches_recovered: int = 0
     matches_basin: int = 0
+    matches_warm_started: int = 0
     degenerate_matches: int = 0
     timings_s: dict = field(default_factory=lambda: {"scan_matching": 0.0, "fusion": 0.0, "optimisation": 0.0})
 
@@ -91,6 +94,7 @@ class SlamPipeline:
         self._scan_kf: list[int] = []            # keyframe node each processed scan hangs from
         self._scan_rel: list[np.ndarray] = []    # pose of the scan in its keyframe
         self._reference = None                   # submap in the last keyframe's frame
+        self._reference_grid = None
         self._last_scan_stamp = -np.inf
         self._version = 0
         self.counters = _Counters()
@@ -213,7 +217,7 @@ class SlamPipeline:
         if mode is FusionMode.odometry or self._reference is None or points_base.shape[0] < self._icp.min_inliers:
             return delta_odom, cov_odom, "odometry", None
         t0 = time.perf_counter()
-        result = self._match(points_base, delta_odom)
+        result = self._match(points_base, delta_odom, cov_odom)
         self.counters.timings_s["scan_matching"] += time.perf_counter() - t0
         if result is None:
             return delta_odom, cov_odom, "odometry", None
@@ -228,7 +232,32 @@ class SlamPipeline:
         self.counters.timings_s["fusion"] += time.perf_counter() - t0
         return fused.mean, fused.covariance, "fused", result
 
-    def _match(self, points_base, guess) -> IcpResult | None:
+    def _match(self, points_base, guess, cov_guess) -> IcpResult | None:
+        """Scan-to-submap match from the odometry guess; a correlative warm start when that fails
+        or the guess is too uncertain in heading for ICP's basin (seed 002's yaw-grid warm start)."""
+        sm = self.config.scan_matching
+        result = self._icp_from(points_base, guess)
+        ok = result is not None and self._acceptable(result)
+        sigma_theta = float(np.sqrt(max(cov_guess[2, 2], 0.0)))
+        if not ok or sigma_theta > sm.warm_start_sigma_rad:
+            warm = self._warm_start(points_base, guess, cov_guess)
+            if warm is not None and self._acceptable(warm) and (not ok or score_match(warm) < score_match(result)):
+                result, ok = warm, True
+                self.counters.matches_warm_started += 1
+        if not ok:
+            self.counters.matches_failed += 1
+            return None
+        if result.degenerate:
+            self.counters.degenerate_matches += 1
+        self.counters.matches_ok += 1
+        return result
+
+    def _acceptable(self, result: IcpResult) -> bool:
+        sm = self.config.scan_matching
+        return result.inlier_ratio >= sm.min_inlier_ratio and result.rmse_m <= sm.max_rmse_m
+
+    def _icp_from(self, points_base, guess) -> IcpResult | None:
+        """ICP with seed 003's recovery and a basin check; None when it has too few pairs."""
         sm = self.config.scan_matching
         try:
             result = match(points_base, self._reference, guess, self._icp)
@@ -239,29 +268,35 @@ class SlamPipeline:
             if better is not result:
                 self.counters.matches_recovered += 1
             result = better
-            # Basin check: a match that wandered far from a good guess may have slid along a
-            # corridor into clutter; refine from the guess with a tight gate and keep the better
-            step = result.pose - np.asarray(guess)
-            if np.hypot(step[0], step[1]) > sm.basin_check_m or abs(wrap_angle(step[2])) > sm.basin_check_rad:
-                tight = replace(self._icp, max_correspondence_m=1.5 * self._icp.min_correspondence_m)
-                try:
-                    near = match(points_base, self._reference, guess, tight)
-                    if score_match(near) < score_match(result):
-                        result = near
-                        self.counters.matches_basin += 1
-                except DegenerateMatch:
-                    pass
         except DegenerateMatch as exc:
             log.debug("scan match failed: %s", exc)
-            self.counters.matches_failed += 1
             return None
-        if result.inlier_ratio < sm.min_inlier_ratio or result.rmse_m > sm.max_rmse_m:
-            self.counters.matches_failed += 1
-            return None
-        if result.degenerate:
-            self.counters.degenerate_matches += 1
-        self.counters.matches_ok += 1
+        # Basin check: a match that wandered far from a good guess may have slid along a
+        # corridor into clutter; refine from the guess with a tight gate and keep the better
+        step = result.pose - np.asarray(guess)
+        if np.hypot(step[0], step[1]) > sm.basin_check_m or abs(wrap_angle(step[2])) > sm.basin_check_rad:
+            tight = replace(self._icp, max_correspondence_m=1.5 * self._icp.min_correspondence_m)
+            try:
+                near = match(points_base, self._reference, guess, tight)
+                if score_match(near) < score_match(result):
+                    result = near
+                    self.counters.matches_basin += 1
+            except DegenerateMatch:
+                pass
         return result
+
+    def _warm_start(self, points_base, guess, cov_guess) -> IcpResult | None:
+        """Correlative search of the submap over the guess's 3-sigma window, then ICP."""
+        sm = self.config.scan_matching
+        if self._reference_grid is None:
+            self._reference_grid = build_likelihood_grid(self._reference.points, resolution_m=0.05,
+                                                         sigma_m=0.05, margin_m=1.0)
+        sig_xy = float(np.sqrt(max(cov_guess[0, 0], cov_guess[1, 1], 0.0)))
+        sig_th = float(np.sqrt(max(cov_guess[2, 2], 0.0)))
+        win_xy = float(np.clip(3.0 * sig_xy, 0.2, sm.warm_start_max_m))
+        win_th = float(np.clip(3.0 * sig_th, np.radians(5.0), sm.warm_start_max_rad))
+        corr = correlative_search(points_base, self._reference_grid, guess, win_xy, win_th)
+        return self._icp_from(points_base, corr.pose)
 
     def _close_loops(self, k: int, points_base: np.ndarray) -> None:
         """Look for, verify and add loop closures ending at the new keyframe k."""
@@ -315,6 +350,7 @@ class SlamPipeline:
         poses = np.array([between(chain[-1], c) for c in chain])
         ref = assemble_reference(poses, [kf.scan for kf in recent], 0.5 * self.config.scan_matching.voxel_m)
         self._reference = ref if ref.size >= self._icp.min_inliers else None
+        self._reference_grid = None              # likelihood grid of the submap, built on demand
 
     # ----------------------------------------------------------------- output
     def status(self) -> dict:
@@ -331,7 +367,7 @@ class SlamPipeline:
             "scan_matching": {
                 "ok": c.matches_ok, "failed": c.matches_failed,
                 "recovered": c.matches_recovered, "degenerate": c.degenerate_matches,
-                "basin_refined": c.matches_basin,
+                "basin_refined": c.matches_basin, "warm_started": c.matches_warm_started,
             },
             "optimiser": {
                 "factors": len(g.records) + (1 if g.size else 0),
