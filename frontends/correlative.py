@@ -114,14 +114,20 @@ def _cells(source: np.ndarray, thetas: np.ndarray, t: np.ndarray, grid: Likeliho
     c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
     px = c * source[:, 0] - s * source[:, 1] + t[0]
     py = s * source[:, 0] + c * source[:, 1] + t[1]
-    cx = np.floor((px - grid.origin_xy[0]) / grid.resolution_m).astype(np.int64)
-    cy = np.floor((py - grid.origin_xy[1]) / grid.resolution_m).astype(np.int64)
+    cx = np.floor((px - grid.origin_xy[0]) / grid.resolution_m).astype(np.int32)
+    cy = np.floor((py - grid.origin_xy[1]) / grid.resolution_m).astype(np.int32)
     return cx, cy
 
 
 def _score(values: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
     """Mean likelihood over the last axis; cells outside the grid count 0."""
     h, w = values.shape
-    # the grid's border cells are zero (build_likelihood_grid's margin), so clipping maps "outside" to 0
-    flat = np.clip(cy, 0, h - 1) * w + np.clip(cx, 0, w - 1)
-    return values.ravel()[flat].mean(axis=-1)
+    # the grid's border cells are zero (build_likelihood_grid's margin), so clipping maps "outside" to 0;
+    # cx, cy are temporaries of the caller: clip them in place
+    np.maximum(cx, 0, out=cx)
+    np.minimum(cx, w - 1, out=cx)
+    np.maximum(cy, 0, out=cy)
+    np.minimum(cy, h - 1, out=cy)
+    cy *= w
+    cy += cx
+    return values.ravel()[cy].mean(axis=-1)
