@@ -145,8 +145,9 @@ class LoopCloser:
             if win_xy > 1.5:
                 self._last_wide_search = k
             far = win_xy > 1.5
-            grid, coarse = self._grids(key, ref_pts, 8 if far else 4)
-            corr = search(source, grid, guess, win_xy, win_th, coarse_factor=8 if far else 4,
+            # a far search works on a 0.1 m lattice (ICP refines it): a quarter of the cells
+            grid, coarse = self._grids(key, ref_pts, 0.1 if far else 0.05, 4)
+            corr = search(source, grid, guess, win_xy, win_th, coarse_factor=4,
                           step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse)
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
                 self.last_reason = f"correlative score {corr.score:.2f} runner-up {corr.runner_up:.2f}"
@@ -180,17 +181,18 @@ class LoopCloser:
             return None
         return res
 
-    def _grids(self, key: tuple, ref_pts: np.ndarray, coarse_factor: int):
+    def _grids(self, key: tuple, ref_pts: np.ndarray, resolution_m: float, coarse_factor: int):
         """Likelihood grid of a local map and its max-pooled coarse version (both cached)."""
         reference, grids, conditioning = self._local_maps[key]
         grids = dict(grids or {})
-        if "fine" not in grids:
+        if resolution_m not in grids:
             # cells beyond the map score 0 either way, so a small margin suffices
-            grids["fine"] = build_likelihood_grid(ref_pts, resolution_m=0.05, sigma_m=0.05, margin_m=1.0)
-        if coarse_factor not in grids:
-            grids[coarse_factor] = coarse_grid(grids["fine"], coarse_factor)
+            grids[resolution_m] = build_likelihood_grid(ref_pts, resolution_m=resolution_m,
+                                                        sigma_m=resolution_m, margin_m=1.0)
+        if (resolution_m, coarse_factor) not in grids:
+            grids[(resolution_m, coarse_factor)] = coarse_grid(grids[resolution_m], coarse_factor)
         self._local_maps[key] = (reference, grids, conditioning)
-        return grids["fine"], grids[coarse_factor]
+        return grids[resolution_m], grids[(resolution_m, coarse_factor)]
 
     def _local_points(self, key: tuple, k: int, chain: np.ndarray, scans: list[OrientedScan]):
         """Points of keyframe j's neighbours (j ± half) in j's frame, cached with their kd-tree."""

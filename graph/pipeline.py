@@ -29,7 +29,7 @@ from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
 from graph.loops import LoopCloser
-from graph.snapshot import Edge, Snapshot
+from graph.snapshot import Snapshot
 
 log = logging.getLogger(__name__)
 
@@ -395,7 +395,7 @@ class SlamPipeline:
             kf_covs = self._graph.marginal_covariances()
             covs = kf_covs[np.asarray(self._scan_kf)]
         records = self._graph.records
-        edges = tuple(Edge(r.i, r.j, r.measurement, r.information, r.kind) for r in records)
+        edges = records           # FactorRecord carries Edge's fields: no per-snapshot copies
         return Snapshot(
             version=self._version,
             stamps=np.asarray(self._scan_stamps),
