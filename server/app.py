@@ -37,6 +37,8 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        if pipeline_factory is default_pipeline:
+            import graph.pipeline  # noqa: F401  -- load GTSAM now, not inside the first session's first batch
         manager = SessionManager(SqliteStore(settings.store_path), pipeline_factory)
         manager.start()
         app.state.manager = manager
