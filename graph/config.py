@@ -115,6 +115,8 @@ class LoopClosure(_Strict):
     consistency_rad: float = Field(0.08, gt=0)
     gate_chi2: float = Field(16.3, gt=0, description="Mahalanobis gate for a loop agreeing with the estimate")
     cauchy_scale: float = Field(1.0, gt=0, description="robust kernel width, in sigmas")
+    batch_after_m: float = Field(0.5, gt=0, description="a loop correcting more than this triggers a batch re-optimisation")
+    batch_after_rad: float = Field(0.1, gt=0)
 
 
 class MapConfig(_Strict):

@@ -321,7 +321,8 @@ class SlamPipeline:
             info = _inverse_psd(start_to_end_frame(m.measurement, m.covariance))
             self._graph.add_between(m.j, m.k, m.measurement, info, "loop", robust=True)
             err = m.measurement - m.guess
-            big |= bool(np.hypot(err[0], err[1]) > 0.25 or abs(wrap_angle(err[2])) > 0.05)
+            lc = self.config.loop_closure
+            big |= bool(np.hypot(err[0], err[1]) > lc.batch_after_m or abs(wrap_angle(err[2])) > lc.batch_after_rad)
         if big:
             self._graph.reoptimise_batch()
         else:
