@@ -9,6 +9,8 @@ from enum import Enum
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from frontends.fusion import CiCriterion
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -137,6 +139,7 @@ class SessionConfig(_Strict):
     odometry_calibration: bool = Field(
         True, description="learn and remove systematic odometry error (scale, turn scale, drift) from scan matching")
     fusion: FusionMode = FusionMode.ci
+    ci_criterion: CiCriterion = Field(CiCriterion.trace, description="what CI's weight minimises: trace or determinant")
     scan_matching: ScanMatching = Field(default_factory=ScanMatching)
     keyframes: Keyframes = Field(default_factory=Keyframes)
     loop_closure: LoopClosure = Field(default_factory=LoopClosure)

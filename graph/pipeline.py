@@ -228,7 +228,8 @@ class SlamPipeline:
         # CI fusion, seed 000 eqs. (3)-(4)
         t0 = time.perf_counter()
         icp_info = result.information / inflation
-        fused = covariance_intersection(delta_odom, _inverse_psd(cov_odom), result.pose, icp_info)
+        fused = covariance_intersection(delta_odom, _inverse_psd(cov_odom), result.pose, icp_info,
+                                        self.config.ci_criterion)
         self.counters.timings_s["fusion"] += time.perf_counter() - t0
         return fused.mean, fused.covariance, "fused", result
 
