@@ -169,12 +169,18 @@ def replay_log(client: CairnClient, carmen: CarmenLog, session_name: str,
                         status=status)
 
 
+SYNTHETIC_YAW_RATE_SIGMA = 0.05   # rad/s/sqrt(Hz): odometry-grade heading, as the log's poses are
+
+
 def with_wheel_geometry(config: Mapping[str, Any] | None) -> dict[str, Any]:
     """The config with its ``wheels`` section complete (defaults filled in), so the session states it."""
     from graph.config import WheelConfig  # pydantic only; kept off the import path of the poses replay
 
     config = dict(config or {})
-    config["wheels"] = WheelConfig.model_validate(config.get("wheels") or {}).model_dump(mode="json")
+    # The synthesised yaw rates carry the log's odometry heading error, not a gyro's:
+    # declare them as noisy as that unless the caller says otherwise
+    wheels = {"sigma_yaw_rate_rad_s": SYNTHETIC_YAW_RATE_SIGMA, **(config.get("wheels") or {})}
+    config["wheels"] = WheelConfig.model_validate(wheels).model_dump(mode="json")
     return config
 
 
