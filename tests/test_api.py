@@ -303,6 +303,9 @@ def test_map_products(http, run, session):
     yaml = http.get(f"/v1/sessions/{session}/map.yaml").text
     assert "image: map.pgm" in yaml and "resolution" in yaml
 
+    head = http.head(f"/v1/sessions/{session}/map.png")
+    assert head.status_code == 200 and head.headers["x-map-resolution"] and head.content == b""
+
 
 def test_tum_and_g2o_exports(http, run, session):
     http.post(f"/v1/sessions/{session}/flush")

@@ -24,21 +24,21 @@ def _map(session_id: str, manager, products, resolution: float | None, fmt: MapF
     return Response(product.body, media_type=MEDIA_TYPES[fmt], headers=product.headers())
 
 
-@router.get("/map.png", response_class=Response, responses={
+@router.api_route("/map.png", methods=["GET", "HEAD"], response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"image/png": {}}}})
 def get_map_png(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
     """Occupancy grid: free light, occupied dark, unknown grey. Origin and resolution in X-Map-* headers."""
     return _map(session_id, manager, products, resolution, MapFormat.png)
 
 
-@router.get("/map.pgm", response_class=Response, responses={
+@router.api_route("/map.pgm", methods=["GET", "HEAD"], response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"image/x-portable-graymap": {}}}})
 def get_map_pgm(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
     """The ROS map_server image (pair it with map.yaml)."""
     return _map(session_id, manager, products, resolution, MapFormat.pgm)
 
 
-@router.get("/map.yaml", response_class=Response, responses={
+@router.api_route("/map.yaml", methods=["GET", "HEAD"], response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"application/yaml": {}}}})
 def get_map_yaml(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
     """The ROS map_server metadata; ``image: map.pgm``."""
