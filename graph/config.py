@@ -76,6 +76,8 @@ class ScanMatching(_Strict):
         0.1, gt=0, description="odometry heading sigma above which a correlative warm start is tried too")
     warm_start_max_m: float = Field(1.0, gt=0, description="largest half-width of the warm-start search")
     warm_start_max_rad: float = Field(1.0, gt=0)
+    warm_start_on_failure_m: float = Field(0.5, gt=0, description="smallest warm-start window once ICP has failed")
+    warm_start_on_failure_rad: float = Field(1.0, gt=0)
     covariance_inflation: float = Field(
         25.0, ge=1,
         description="variance factor on Censi's covariance: neighbouring beams' errors are correlated, "

@@ -241,7 +241,7 @@ class SlamPipeline:
         ok = result is not None and self._acceptable(result)
         sigma_theta = float(np.sqrt(max(cov_guess[2, 2], 0.0)))
         if not ok or sigma_theta > sm.warm_start_sigma_rad:
-            warm = self._warm_start(points_base, guess, cov_guess)
+            warm = self._warm_start(points_base, guess, cov_guess, widen=not ok)
             if warm is not None and self._acceptable(warm) and (not ok or score_match(warm) < score_match(result)):
                 result, ok = warm, True
                 self.counters.matches_warm_started += 1
@@ -286,8 +286,12 @@ class SlamPipeline:
                 pass
         return result
 
-    def _warm_start(self, points_base, guess, cov_guess) -> IcpResult | None:
-        """Correlative search of the submap over the guess's 3-sigma window, then ICP."""
+    def _warm_start(self, points_base, guess, cov_guess, widen: bool) -> IcpResult | None:
+        """Correlative search of the submap over the guess's 3-sigma window, then ICP.
+
+        ``widen``: ICP already failed from the guess, so the odometry is likely worse than
+        it claims (a slip): search at least ``warm_start_on_failure_m`` / ``_rad``.
+        """
         sm = self.config.scan_matching
         if self._reference_grid is None:
             self._reference_grid = build_likelihood_grid(self._reference.points, resolution_m=0.05,
@@ -296,6 +300,9 @@ class SlamPipeline:
         sig_th = float(np.sqrt(max(cov_guess[2, 2], 0.0)))
         win_xy = float(np.clip(3.0 * sig_xy, 0.2, sm.warm_start_max_m))
         win_th = float(np.clip(3.0 * sig_th, np.radians(5.0), sm.warm_start_max_rad))
+        if widen:
+            win_xy = max(win_xy, sm.warm_start_on_failure_m)
+            win_th = max(win_th, sm.warm_start_on_failure_rad)
         corr = correlative_search(points_base, self._reference_grid, guess, win_xy, win_th)
         return self._icp_from(points_base, corr.pose)
 
