@@ -1,8 +1,8 @@
-"""The ``cairn`` command: ``cairn serve``, ``cairn replay``, ``cairn evaluate`` and ``cairn bench slam``.
+"""The ``cairn`` command: ``cairn serve``, ``cairn replay``, ``cairn evaluate``, ``cairn bench slam|pso``.
 
 Each subcommand is a pure function (``serve``, ``replay``, ``evaluate``,
-:func:`clients.bench_slam.bench_slam`) plus a thin adapter that turns parsed flags into its
-arguments and prints the outcome.
+:func:`clients.bench_slam.bench_slam`, :func:`clients.bench_pso.bench_pso`) plus a thin
+adapter that turns parsed flags into its arguments and prints the outcome.
 """
 from __future__ import annotations
 
@@ -165,9 +165,18 @@ def _bench_slam_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_pso_command(args: argparse.Namespace) -> int:
+    # Imported here: the bench code loads only for this command
+    from clients.bench_pso import bench_pso, headline
+
+    report = bench_pso(trials=args.trials, seed=args.seed, emit=lambda line: print(line, flush=True))
+    print(json.dumps(headline(report)))
+    return 0
+
+
 def _add_bench_commands(commands) -> None:
-    """``cairn bench slam`` (and room for more benchmarks beside it)."""
-    bench = commands.add_parser("bench", help="benchmarks on the shared logs (slam)")
+    """``cairn bench slam`` and ``cairn bench pso``."""
+    bench = commands.add_parser("bench", help="benchmarks (slam: the shared logs; pso: line-map alignment)")
     benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
     p = benches.add_parser(
         "slam", help="replay noisy shared logs through the pipeline and score them with score.py",
@@ -196,6 +205,15 @@ def _add_bench_commands(commands) -> None:
     p.add_argument("--max-scans", type=_positive_int, default=None, metavar="N",
                    help="replay only the first N scans of each log (scored on those; coverage says how many)")
     p.set_defaults(run=_bench_slam_command)
+    p = benches.add_parser(
+        "pso", help="seed 000 Fig. 6: PSO vs a local optimiser aligning 2, 4 and 7 segments to a line map",
+        description="Simulated scans along the L-shaped floor; per trial one perturbed guess of the true "
+                    "pose (dx, dy ~ U(-0.4, 0.4) m, dtheta ~ U(-15, 15) deg) shared by every method and "
+                    "segment count; success = pose error under 5 cm and 1 deg. Prints a table and last "
+                    "one JSON object with success rate and mean time per segment count and method.")
+    p.add_argument("--trials", type=_positive_int, default=50, metavar="N", help="trials (default 50)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.set_defaults(run=_bench_pso_command)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,248 @@
+"""Line-segment extraction: polygon rooms, seed 001 ch. 5's two-line scene, regression, merging, covariance."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from clients.sim import simulate_scan
+from frontends.lines import (ExtractionParams, LineFit, LineSegment, extract_segments, fit_line,
+                             line_covariance, normalise_line, transform_segment)
+from frontends.pose2d import invert, transform_points, wrap_angle
+
+SIGMA_M = 0.01
+RHO_TOL_M = 0.02
+ALPHA_TOL_RAD = math.radians(0.5)
+
+
+# -- shared helpers (imported by test_line_association and test_pso) ----------
+
+def polygon_walls(vertices) -> np.ndarray:
+    """Walls (s, 4) of the closed polygon through vertices (s, 2), map frame, m."""
+    v = np.asarray(vertices, float)
+    return np.hstack([v, np.roll(v, -1, axis=0)])
+
+
+def wall_line(wall: np.ndarray, frame_pose=(0.0, 0.0, 0.0)) -> tuple[float, float]:
+    """(ρ, α) of a wall (4,) given in the map frame, expressed in the frame at ``frame_pose`` (map frame)."""
+    a, b = transform_points(invert(np.asarray(frame_pose, float)), np.asarray(wall, float).reshape(2, 2))
+    d = b - a
+    n = np.array([-d[1], d[0]]) / np.hypot(*d)
+    return normalise_line(float(n @ a), math.atan2(n[1], n[0]))
+
+
+def line_error(seg: LineSegment, rho: float, alpha: float) -> tuple[float, float]:
+    """(|Δρ| m, |Δα| rad) between a segment and a line; (ρ, α) and (-ρ, α + π) are one line."""
+    d_alpha = float(wrap_angle(seg.alpha - alpha))
+    if abs(d_alpha) > math.pi / 2:   # a line through the origin can come out with either normal
+        return abs(seg.rho + rho), abs(float(wrap_angle(d_alpha + math.pi)))
+    return abs(seg.rho - rho), abs(d_alpha)
+
+
+def on_line(seg: LineSegment, rho: float, alpha: float, rho_tol_m: float = RHO_TOL_M,
+            alpha_tol_rad: float = ALPHA_TOL_RAD) -> bool:
+    d_rho, d_alpha = line_error(seg, rho, alpha)
+    return d_rho < rho_tol_m and d_alpha < alpha_tol_rad
+
+
+def scan_segments(walls: np.ndarray, pose, rng: np.random.Generator, *, n_beams: int = 720,
+                  fov_rad: float = 2 * math.pi, sigma_m: float = SIGMA_M,
+                  params: ExtractionParams | None = None, max_range_m: float = 30.0) -> list[LineSegment]:
+    """Segments (sensor frame) of one simulated scan from ``pose`` (3,), map frame."""
+    scan = simulate_scan(walls, np.asarray(pose, float), 0.0, rng, n_beams=n_beams, fov_rad=fov_rad,
+                         range_sigma_m=sigma_m, max_range_m=max_range_m)
+    params = params or ExtractionParams(range_sigma_m=max(sigma_m, 1e-4))
+    return extract_segments(scan.points(), scan.ranges[scan.valid], scan.angle_increment, params)
+
+
+ROOMS = {   # polygon vertices, and a pose inside from which every wall is in sight
+    "rectangle": ([[0, 0], [6, 0], [6, 4], [0, 4]], (2.5, 1.5, 0.4)),
+    "pentagon": ([[0, 0], [5, -1], [7, 2], [4, 5], [0, 4]], (3.0, 2.0, 1.0)),
+    "hexagon": ([[0, 0], [3, -1.5], [6, 0], [6.5, 3], [3, 5], [-0.5, 3]], (3.0, 1.5, -0.5)),
+    "chamfered": ([[0, 0], [6, 0], [6, 4], [0.7, 4], [0, 3.3]], (1.5, 2.6, 2.0)),
+    "l_shaped": ([[0, 0], [8, 0], [8, 3], [3, 3], [3, 6], [0, 6]], (1.5, 1.5, 0.2)),
+}
+
+
+# -- polygon rooms ----------------------------------------------------------------
+
+@pytest.mark.parametrize("fit", list(LineFit))
+@pytest.mark.parametrize("room", sorted(ROOMS))
+def test_every_wall_of_a_polygon_room_is_extracted_within_2cm_and_half_a_degree(room, fit):
+    vertices, pose = ROOMS[room]
+    walls = polygon_walls(vertices)
+    segs = scan_segments(walls, pose, np.random.default_rng(0), params=ExtractionParams(fit=fit))
+    long_walls = [w for w in walls if np.hypot(*(w[2:] - w[:2])) > 0.5]
+    matched = set()
+    for wall in long_walls:
+        rho, alpha = wall_line(wall, pose)
+        errors = [line_error(s, rho, alpha) for s in segs]
+        hits = [j for j, (dr, da) in enumerate(errors) if dr < RHO_TOL_M and da < ALPHA_TOL_RAD]
+        assert len(hits) == 1, f"{room} wall {wall.tolist()}: {len(hits)} segments, errors {errors}"
+        matched.add(hits[0])
+    assert len(segs) == len(long_walls), f"{room}: {len(segs)} segments for {len(long_walls)} walls"
+
+
+def test_segments_are_normal_form_with_projected_endpoints():
+    vertices, pose = ROOMS["hexagon"]
+    for seg in scan_segments(polygon_walls(vertices), pose, np.random.default_rng(1)):
+        assert seg.rho >= 0.0 and -math.pi <= seg.alpha < math.pi
+        assert seg.endpoints.shape == (2, 2) and seg.covariance.shape == (2, 2)
+        # Both endpoints lie on the line (they are projections onto it)
+        np.testing.assert_allclose(seg.endpoints @ seg.normal, seg.rho, atol=1e-9)
+        assert seg.n_points >= ExtractionParams().min_points
+
+
+# -- seed 001 ch. 5 -------------------------------------------------------------------
+
+# Seed 001 ch. 5 gives the scene as: a 5 m x 5 m room, a laser with 180° scans in 0.5° steps,
+# clustering threshold 30 cm and splitting threshold 50 cm, two walls (its Fig. 28, drawn,
+# not tabulated) and their fitted lines ρ = 119.8264 cm, α = 44.7984° and ρ = 12.0180 cm,
+# α = -42.7858°. The walls' coordinates are only in the figure, so the scene here takes the
+# reported fits as the walls' lines, meeting in a corner and each running to the room's axes,
+# scanned from the seed's robot state (x = 20 cm, y = 30 cm, heading 45°).
+SEED001_LINES = [(1.198264, math.radians(44.7984)), (0.120180, math.radians(-42.7858))]
+SEED001_POSE = (0.20, 0.30, math.radians(45.0))
+
+
+def seed001_walls() -> np.ndarray:
+    (r1, a1), (r2, a2) = SEED001_LINES
+    corner = np.linalg.solve([[math.cos(a1), math.sin(a1)], [math.cos(a2), math.sin(a2)]], [r1, r2])
+    on_y_axis = (0.0, r1 / math.sin(a1))    # line 1 meets x = 0
+    on_x_axis = (r2 / math.cos(a2), 0.0)    # line 2 meets y = 0
+    return np.array([[*on_x_axis, *corner], [*corner, *on_y_axis]])
+
+
+@pytest.mark.parametrize("params", [ExtractionParams(),
+                                    ExtractionParams(cluster_min_gap_m=0.30, split_distance_m=0.50)],
+                         ids=["defaults", "seed-thresholds"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_seed001_two_line_scene_reproduces_the_reported_fits(params, seed):
+    segs = scan_segments(seed001_walls(), SEED001_POSE, np.random.default_rng(seed), n_beams=360,
+                         fov_rad=math.pi, params=params)
+    in_map = [transform_segment(s, SEED001_POSE) for s in segs]
+    assert len(in_map) == 2
+    for rho, alpha in SEED001_LINES:
+        best = min((line_error(s, rho, alpha) for s in in_map), key=lambda e: e[0] + e[1])
+        assert best[0] < RHO_TOL_M and best[1] < ALPHA_TOL_RAD, (rho, math.degrees(alpha), best)
+
+
+# -- fits ---------------------------------------------------------------------------------
+
+def test_regression_picks_y_of_x_or_x_of_y_by_spread_and_matches_orthogonal_fit_on_exact_points():
+    s = np.linspace(-2.0, 2.0, 50)
+    for alpha in np.radians([0.0, 30.0, 89.0, 90.0, 135.0, -60.0]):
+        n, t = np.array([math.cos(alpha), math.sin(alpha)]), np.array([-math.sin(alpha), math.cos(alpha)])
+        pts = 1.5 * n + s[:, None] * t
+        for fit in LineFit:
+            rho, a = fit_line(pts, fit)
+            assert rho == pytest.approx(1.5, abs=1e-9)
+            assert abs(wrap_angle(a - alpha)) < 1e-9
+
+
+def test_regression_differs_from_orthogonal_fit_on_noisy_points_but_both_are_close():
+    rng = np.random.default_rng(3)
+    s = np.linspace(0.0, 3.0, 60)
+    alpha = math.radians(50.0)
+    normal, tangent = np.array([math.cos(alpha), math.sin(alpha)]), np.array([-math.sin(alpha), math.cos(alpha)])
+    pts = 2.0 * normal + s[:, None] * tangent
+    pts += rng.normal(0.0, 0.02, pts.shape)
+    tls, reg = fit_line(pts, LineFit.total_least_squares), fit_line(pts, LineFit.regression)
+    assert tls != reg
+    for rho, a in (tls, reg):
+        assert abs(rho - 2.0) < RHO_TOL_M and abs(wrap_angle(a - alpha)) < math.radians(1.0)
+
+
+# -- merging ----------------------------------------------------------------------------------
+
+def test_merging_joins_a_wall_split_in_two_by_a_gap():
+    # The south wall has a 0.3 m slot: the scan sees two collinear pieces
+    walls = np.array([[0, 0, 2.85, 0], [3.15, 0, 6, 0], [6, 0, 6, 4], [6, 4, 0, 4], [0, 4, 0, 0]], float)
+    pose = (3.0, 2.0, 0.0)
+    joined = scan_segments(walls, pose, np.random.default_rng(0))
+    apart = scan_segments(walls, pose, np.random.default_rng(0), params=ExtractionParams(merge_gap_m=0.1))
+    rho, alpha = wall_line(walls[0], pose)
+    south = [s for s in joined if on_line(s, rho, alpha)]
+    south_apart = [s for s in apart if on_line(s, rho, alpha, alpha_tol_rad=math.radians(2.0))]
+    assert len(south_apart) == 2
+    assert len(south) == 1
+    assert south[0].length_m == pytest.approx(6.0, abs=0.1)
+    assert south[0].n_points == sum(s.n_points for s in south_apart)
+    assert line_error(south[0], rho, alpha)[1] < ALPHA_TOL_RAD
+
+
+# -- covariance ----------------------------------------------------------------------------------
+
+def _wall_points(n_beams: int, sigma_m: float, rng: np.random.Generator) -> np.ndarray:
+    walls = np.array([[3.0, -2.0, 3.0, 2.0]])
+    scan = simulate_scan(walls, np.zeros(3), 0.0, rng, n_beams=n_beams, fov_rad=math.pi, range_sigma_m=sigma_m)
+    return scan.points()
+
+
+def test_covariance_shrinks_with_more_points_and_grows_with_range_noise():
+    rng = np.random.default_rng(0)
+    cov = {}
+    for n_beams in (180, 720):
+        for sigma in (0.01, 0.03):
+            seg = scan_segments(np.array([[3.0, -2.0, 3.0, 2.0]]), np.zeros(3), rng, n_beams=n_beams,
+                                fov_rad=math.pi, sigma_m=sigma)[0]
+            cov[n_beams, sigma] = np.diag(seg.covariance)
+    assert np.all(cov[720, 0.01] < cov[180, 0.01]) and np.all(cov[720, 0.03] < cov[180, 0.03])
+    assert np.all(cov[180, 0.03] > cov[180, 0.01]) and np.all(cov[720, 0.03] > cov[720, 0.01])
+    # Propagated from the range noise: it scales with σ² for the same points
+    pts = _wall_points(180, 0.01, rng)
+    rho, alpha = fit_line(pts)
+    np.testing.assert_allclose(line_covariance(pts, rho, alpha, 0.03), 9.0 * line_covariance(pts, rho, alpha, 0.01))
+
+
+def test_covariance_matches_the_spread_of_repeated_fits():
+    rng = np.random.default_rng(7)
+    fits, predicted = [], []
+    for _ in range(300):
+        pts = _wall_points(180, 0.01, rng)
+        rho, alpha = fit_line(pts)
+        fits.append((rho, alpha))
+        predicted.append(line_covariance(pts, rho, alpha, 0.01))
+    empirical = np.cov(np.array(fits).T)
+    model = np.mean(predicted, axis=0)
+    np.testing.assert_allclose(np.sqrt(np.diag(empirical)), np.sqrt(np.diag(model)), rtol=0.15)
+
+
+# -- frames ----------------------------------------------------------------------------------------
+
+def test_transform_segment_moves_the_line_endpoints_and_covariance_between_frames():
+    vertices, pose = ROOMS["pentagon"]
+    walls = polygon_walls(vertices)
+    for seg in scan_segments(walls, pose, np.random.default_rng(2)):
+        in_map = transform_segment(seg, pose)
+        np.testing.assert_allclose(in_map.endpoints, transform_points(pose, seg.endpoints), atol=1e-12)
+        np.testing.assert_allclose(in_map.endpoints @ in_map.normal, in_map.rho, atol=1e-9)
+        assert in_map.rho >= 0.0
+        back = transform_segment(in_map, invert(np.asarray(pose)))
+        assert back.rho == pytest.approx(seg.rho, abs=1e-9)
+        assert abs(wrap_angle(back.alpha - seg.alpha)) < 1e-9
+        np.testing.assert_allclose(back.covariance, seg.covariance, rtol=1e-6, atol=1e-14)
+        # Same wall, same line, whichever frame it was fitted in
+        wall = min(walls, key=lambda w: sum(line_error(seg, *wall_line(w, pose))))
+        dr, da = line_error(in_map, *wall_line(wall))
+        assert dr < RHO_TOL_M and da < ALPHA_TOL_RAD
+
+
+def test_transform_segment_covariance_is_the_first_order_propagation():
+    seg = LineSegment(2.0, 0.3, np.array([[1.6, 0.4], [2.2, -1.5]]), np.array([[4e-4, 1e-5], [1e-5, 9e-5]]), 50)
+    a2b = np.array([1.0, -0.5, 0.7])
+    rng = np.random.default_rng(0)
+    draws = rng.multivariate_normal([seg.rho, seg.alpha], seg.covariance, 20000)
+    moved = np.array([(m.rho, m.alpha) for m in (transform_segment(LineSegment(r, a, seg.endpoints, seg.covariance, 50),
+                                                                    a2b) for r, a in draws)])
+    np.testing.assert_allclose(np.cov(moved.T), transform_segment(seg, a2b).covariance, rtol=0.05, atol=1e-7)
+
+
+def test_inputs_are_checked():
+    from frontends.errors import FrontendError
+
+    with pytest.raises(FrontendError, match="points must be"):
+        extract_segments(np.zeros((10, 3)), np.zeros(10), 0.01)
+    with pytest.raises(FrontendError, match="ranges must be"):
+        extract_segments(np.zeros((10, 2)), np.zeros(9), 0.01)
