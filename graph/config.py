@@ -60,7 +60,9 @@ class FusionMode(str, Enum):
 
 
 class ScanMatching(_Strict):
-    max_range_m: float = Field(30.0, gt=0, description="beams beyond are ignored for matching")
+    max_range_m: float = Field(
+        80.0, gt=0, description="beams beyond are ignored for matching; every return by default: in a long "
+                                "corridor the far end wall is the only constraint along it")
     min_range_m: float = Field(0.1, ge=0)
     voxel_m: float = Field(0.05, gt=0, description="downsampling cell of the matched scan")
     max_iterations: int = Field(40, ge=1, le=500)
@@ -78,6 +80,9 @@ class ScanMatching(_Strict):
     warm_start_max_rad: float = Field(1.0, gt=0)
     warm_start_on_failure_m: float = Field(0.5, gt=0, description="smallest warm-start window once ICP has failed")
     warm_start_on_failure_rad: float = Field(1.0, gt=0)
+    odometry_gate_chi2: float = Field(
+        21.1, gt=0, description="a match whose increment is further from the odometry than this Mahalanobis "
+                                "distance (odometry covariance, 3 dof, ~99.99 %) is refined near the guess or refused")
     covariance_inflation: float = Field(
         25.0, ge=1,
         description="variance factor on Censi's covariance: neighbouring beams' errors are correlated, "
@@ -125,7 +130,7 @@ class LoopClosure(_Strict):
 
 class MapConfig(_Strict):
     resolution_m: float = Field(0.05, gt=0.005, le=2.0)
-    max_range_m: float = Field(30.0, gt=0, description="beams beyond are not traced")
+    max_range_m: float = Field(80.0, gt=0, description="beams beyond are not traced (nor matched)")
     log_odds_hit: float = Field(0.9, gt=0)
     log_odds_miss: float = Field(0.4, gt=0)
     log_odds_min: float = Field(-4.0, lt=0)

@@ -57,6 +57,7 @@ class _Counters:
     matches_basin: int = 0
     matches_warm_started: int = 0
     degenerate_matches: int = 0
+    matches_odometry_gated: int = 0
     timings_s: dict = field(default_factory=lambda: {"scan_matching": 0.0, "fusion": 0.0, "optimisation": 0.0})
 
 
@@ -239,12 +240,21 @@ class SlamPipeline:
         sm = self.config.scan_matching
         result = self._icp_from(points_base, guess)
         ok = result is not None and self._acceptable(result)
+        guess_failed = not ok
         sigma_theta = float(np.sqrt(max(cov_guess[2, 2], 0.0)))
         if not ok or sigma_theta > sm.warm_start_sigma_rad:
             warm = self._warm_start(points_base, guess, cov_guess, widen=not ok)
             if warm is not None and self._acceptable(warm) and (not ok or score_match(warm) < score_match(result)):
                 result, ok = warm, True
                 self.counters.matches_warm_started += 1
+        # A fit that contradicts the odometry far beyond its noise slid into a wrong minimum
+        # (a corridor, a doorway): a tight fit near the guess, or no match at all. Not when ICP
+        # could not start from the odometry at all: then the odometry is the suspect (a slip).
+        if ok and not guess_failed and not self._agrees_with_odometry(result, guess, cov_guess):
+            near = self._icp_near(points_base, guess)
+            ok = near is not None and self._acceptable(near) and self._agrees_with_odometry(near, guess, cov_guess)
+            result = near if ok else None
+            self.counters.matches_odometry_gated += 1
         if not ok:
             self.counters.matches_failed += 1
             return None
@@ -252,6 +262,20 @@ class SlamPipeline:
             self.counters.degenerate_matches += 1
         self.counters.matches_ok += 1
         return result
+
+    def _agrees_with_odometry(self, result: IcpResult, guess, cov_guess) -> bool:
+        """Mahalanobis test of the match against the odometry increment, under both covariances."""
+        err = result.pose - np.asarray(guess, float)
+        err[2] = float(wrap_angle(err[2]))
+        cov = np.asarray(cov_guess, float) + result.covariance * self.config.scan_matching.covariance_inflation
+        return float(err @ _inverse_psd(cov) @ err) <= self.config.scan_matching.odometry_gate_chi2
+
+    def _icp_near(self, points_base, guess) -> IcpResult | None:
+        tight = replace(self._icp, max_correspondence_m=1.5 * self._icp.min_correspondence_m)
+        try:
+            return match(points_base, self._reference, guess, tight)
+        except DegenerateMatch:
+            return None
 
     def _acceptable(self, result: IcpResult) -> bool:
         sm = self.config.scan_matching
@@ -377,6 +401,7 @@ class SlamPipeline:
                 "ok": c.matches_ok, "failed": c.matches_failed,
                 "recovered": c.matches_recovered, "degenerate": c.degenerate_matches,
                 "basin_refined": c.matches_basin, "warm_started": c.matches_warm_started,
+                "odometry_gated": c.matches_odometry_gated,
             },
             "optimiser": {
                 "factors": len(g.records) + (1 if g.size else 0),
