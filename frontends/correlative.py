@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import distance_transform_edt, maximum_filter
 
-from frontends.pose2d import rotation
 
 
 @dataclass(frozen=True)

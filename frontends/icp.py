@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from frontends.errors import DegenerateMatch
-from frontends.pose2d import rotation, wrap_angle
+from frontends.pose2d import rotation
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ import numpy as np
 from frontends.correlative import build_likelihood_grid, coarse_grid, search
 from frontends.errors import DegenerateMatch
 from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum
-from frontends.pose2d import between, compose, invert, transform_points, wrap_angle
+from frontends.pose2d import between, compose, invert, wrap_angle
 from frontends.submap import OrientedScan, assemble_reference
 from graph.config import LoopClosure
 

@@ -9,25 +9,23 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from frontends.calibration import OdometryCalibrator
-from frontends.correlative import build_likelihood_grid
-from frontends.correlative import search as correlative_search
-from frontends.errors import DegenerateMatch
 from frontends.fusion import covariance_intersection
-from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimum, score_match
+from frontends.icp import IcpParams
 from frontends.odometry import (AlphaNoise, OdometryBuffer, PoseUncertainty, increment_with_covariance,
                                 start_to_end_frame)
-from frontends.pose2d import between, compose, transform_points, wrap_angle
+from frontends.pose2d import between, compose, wrap_angle
 from frontends.scan import LaserScan
 from frontends.submap import OrientedScan, assemble_reference, orient_scan
 from frontends.wheels import WheelImuOdometry
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
+from graph.local_matching import SubmapMatcher, inverse_psd
 from graph.loops import LoopCloser
 from graph.snapshot import Snapshot
 
@@ -51,19 +49,7 @@ class _Counters:
     scans_received: int = 0
     scans_processed: int = 0
     scans_without_odometry: int = 0
-    matches_ok: int = 0
-    matches_failed: int = 0
-    matches_recovered: int = 0
-    matches_basin: int = 0
-    matches_warm_started: int = 0
-    degenerate_matches: int = 0
-    matches_odometry_gated: int = 0
     timings_s: dict = field(default_factory=lambda: {"scan_matching": 0.0, "fusion": 0.0, "optimisation": 0.0})
-
-
-def _inverse_psd(cov: np.ndarray) -> np.ndarray:
-    evals, evecs = np.linalg.eigh(0.5 * (cov + cov.T))
-    return (evecs / np.maximum(evals, 1e-12)) @ evecs.T
 
 
 class SlamPipeline:
@@ -94,8 +80,7 @@ class SlamPipeline:
         self._scan_stamps: list[float] = []
         self._scan_kf: list[int] = []            # keyframe node each processed scan hangs from
         self._scan_rel: list[np.ndarray] = []    # pose of the scan in its keyframe
-        self._reference = None                   # submap in the last keyframe's frame
-        self._reference_grid = None
+        self._matcher = SubmapMatcher(sm, self._icp)   # owns the local map of recent keyframes
         self._last_scan_stamp = -np.inf
         self._version = 0
         self.counters = _Counters()
@@ -193,7 +178,7 @@ class SlamPipeline:
         if self._is_keyframe(delta, scan.stamp - last.stamp):
             kf_pose = self._graph.pose(last.node)
             node = self._graph.add_next(compose(kf_pose, delta))
-            self._graph.add_between(last.node, node, delta, _inverse_psd(start_to_end_frame(delta, cov)), kind)
+            self._graph.add_between(last.node, node, delta, inverse_psd(start_to_end_frame(delta, cov)), kind)
             t0 = time.perf_counter()
             self._graph.update()
             self.counters.timings_s["optimisation"] += time.perf_counter() - t0
@@ -215,10 +200,11 @@ class SlamPipeline:
     def _estimate_increment(self, points_base, delta_odom, cov_odom):
         """Increment from the last keyframe: odometry, scan matching, or their CI fusion."""
         mode = self.config.fusion
-        if mode is FusionMode.odometry or self._reference is None or points_base.shape[0] < self._icp.min_inliers:
+        if (mode is FusionMode.odometry or self._matcher.reference is None
+                or points_base.shape[0] < self._icp.min_inliers):
             return delta_odom, cov_odom, "odometry", None
         t0 = time.perf_counter()
-        result = self._match(points_base, delta_odom, cov_odom)
+        result = self._matcher.match(points_base, delta_odom, cov_odom)
         self.counters.timings_s["scan_matching"] += time.perf_counter() - t0
         if result is None:
             return delta_odom, cov_odom, "odometry", None
@@ -229,106 +215,10 @@ class SlamPipeline:
         # CI fusion, seed 000 eqs. (3)-(4)
         t0 = time.perf_counter()
         icp_info = result.information / inflation
-        fused = covariance_intersection(delta_odom, _inverse_psd(cov_odom), result.pose, icp_info,
+        fused = covariance_intersection(delta_odom, inverse_psd(cov_odom), result.pose, icp_info,
                                         self.config.ci_criterion)
         self.counters.timings_s["fusion"] += time.perf_counter() - t0
         return fused.mean, fused.covariance, "fused", result
-
-    def _match(self, points_base, guess, cov_guess) -> IcpResult | None:
-        """Scan-to-submap match from the odometry guess; a correlative warm start when that fails
-        or the guess is too uncertain in heading for ICP's basin (seed 002's yaw-grid warm start)."""
-        sm = self.config.scan_matching
-        result = self._icp_from(points_base, guess)
-        ok = result is not None and self._acceptable(result)
-        guess_failed = not ok
-        sigma_theta = float(np.sqrt(max(cov_guess[2, 2], 0.0)))
-        if not ok or sigma_theta > sm.warm_start_sigma_rad:
-            warm = self._warm_start(points_base, guess, cov_guess, widen=not ok)
-            if warm is not None and self._acceptable(warm) and (not ok or score_match(warm) < score_match(result)):
-                result, ok = warm, True
-                self.counters.matches_warm_started += 1
-        # A fit that contradicts the odometry far beyond its noise slid into a wrong minimum
-        # (a corridor, a doorway): a tight fit near the guess, or no match at all. Not when ICP
-        # could not start from the odometry at all: then the odometry is the suspect (a slip).
-        if ok and not guess_failed and not self._agrees_with_odometry(result, guess, cov_guess):
-            near = self._icp_near(points_base, guess)
-            ok = near is not None and self._acceptable(near) and self._agrees_with_odometry(near, guess, cov_guess)
-            result = near if ok else None
-            self.counters.matches_odometry_gated += 1
-        if not ok:
-            self.counters.matches_failed += 1
-            return None
-        if result.degenerate:
-            self.counters.degenerate_matches += 1
-        self.counters.matches_ok += 1
-        return result
-
-    def _agrees_with_odometry(self, result: IcpResult, guess, cov_guess) -> bool:
-        """Mahalanobis test of the match against the odometry increment, under both covariances."""
-        err = result.pose - np.asarray(guess, float)
-        err[2] = float(wrap_angle(err[2]))
-        cov = np.asarray(cov_guess, float) + result.covariance * self.config.scan_matching.covariance_inflation
-        return float(err @ _inverse_psd(cov) @ err) <= self.config.scan_matching.odometry_gate_chi2
-
-    def _icp_near(self, points_base, guess) -> IcpResult | None:
-        tight = replace(self._icp, max_correspondence_m=1.5 * self._icp.min_correspondence_m)
-        try:
-            return match(points_base, self._reference, guess, tight)
-        except DegenerateMatch:
-            return None
-
-    def _acceptable(self, result: IcpResult) -> bool:
-        sm = self.config.scan_matching
-        return result.inlier_ratio >= sm.min_inlier_ratio and result.rmse_m <= sm.max_rmse_m
-
-    def _icp_from(self, points_base, guess) -> IcpResult | None:
-        """ICP with seed 003's recovery and a basin check; None when it has too few pairs."""
-        sm = self.config.scan_matching
-        try:
-            result = match(points_base, self._reference, guess, self._icp)
-            better = recover_from_local_minimum(
-                points_base, self._reference, result, self._icp,
-                quality_threshold_m2=(0.5 * sm.min_correspondence_m) ** 2,
-                offset_m=0.5 * sm.max_correspondence_m, offset_rad=0.1)
-            if better is not result:
-                self.counters.matches_recovered += 1
-            result = better
-        except DegenerateMatch as exc:
-            log.debug("scan match failed: %s", exc)
-            return None
-        # Basin check: a match that wandered far from a good guess may have slid along a
-        # corridor into clutter; refine from the guess with a tight gate and keep the better
-        step = result.pose - np.asarray(guess)
-        if np.hypot(step[0], step[1]) > sm.basin_check_m or abs(wrap_angle(step[2])) > sm.basin_check_rad:
-            tight = replace(self._icp, max_correspondence_m=1.5 * self._icp.min_correspondence_m)
-            try:
-                near = match(points_base, self._reference, guess, tight)
-                if score_match(near) < score_match(result):
-                    result = near
-                    self.counters.matches_basin += 1
-            except DegenerateMatch:
-                pass
-        return result
-
-    def _warm_start(self, points_base, guess, cov_guess, widen: bool) -> IcpResult | None:
-        """Correlative search of the submap over the guess's 3-sigma window, then ICP.
-
-        ``widen``: ICP already failed from the guess, so the odometry is likely worse than
-        it claims (a slip): search at least ``warm_start_on_failure_m`` / ``_rad``.
-        """
-        sm = self.config.scan_matching
-        if self._reference_grid is None:
-            self._reference_grid = build_likelihood_grid(self._reference.points, resolution_m=0.05,
-                                                         sigma_m=0.05, margin_m=1.0)
-        sig_xy = float(np.sqrt(max(cov_guess[0, 0], cov_guess[1, 1], 0.0)))
-        sig_th = float(np.sqrt(max(cov_guess[2, 2], 0.0)))
-        win_xy = float(np.clip(3.0 * sig_xy, 0.2, sm.warm_start_max_m))
-        win_th = float(np.clip(3.0 * sig_th, np.radians(5.0), sm.warm_start_max_rad))
-        if widen:
-            win_xy = max(win_xy, sm.warm_start_on_failure_m)
-            win_th = max(win_th, sm.warm_start_on_failure_rad)
-        corr = correlative_search(points_base, self._reference_grid, guess, win_xy, win_th)
-        return self._icp_from(points_base, corr.pose)
 
     def _close_loops(self, k: int, points_base: np.ndarray) -> None:
         """Look for, verify and add loop closures ending at the new keyframe k."""
@@ -350,7 +240,7 @@ class SlamPipeline:
         t0 = time.perf_counter()
         big = False
         for m in loops:
-            info = _inverse_psd(start_to_end_frame(m.measurement, m.covariance))
+            info = inverse_psd(start_to_end_frame(m.measurement, m.covariance))
             self._graph.add_between(m.j, m.k, m.measurement, info, "loop", robust=True)
             err = m.measurement - m.guess
             lc = self.config.loop_closure
@@ -382,8 +272,7 @@ class SlamPipeline:
         chain = self._chain[-len(recent):]
         poses = np.array([between(chain[-1], c) for c in chain])
         ref = assemble_reference(poses, [kf.scan for kf in recent], 0.5 * self.config.scan_matching.voxel_m)
-        self._reference = ref if ref.size >= self._icp.min_inliers else None
-        self._reference_grid = None              # likelihood grid of the submap, built on demand
+        self._matcher.set_reference(ref if ref.size >= self._icp.min_inliers else None)
 
     # ----------------------------------------------------------------- output
     def status(self) -> dict:
@@ -397,12 +286,7 @@ class SlamPipeline:
             "scans_without_odometry": c.scans_without_odometry,
             "keyframes": len(self._keyframes),
             "last_stamp": self._scan_stamps[-1] if self._scan_stamps else None,
-            "scan_matching": {
-                "ok": c.matches_ok, "failed": c.matches_failed,
-                "recovered": c.matches_recovered, "degenerate": c.degenerate_matches,
-                "basin_refined": c.matches_basin, "warm_started": c.matches_warm_started,
-                "odometry_gated": c.matches_odometry_gated,
-            },
+            "scan_matching": dict(self._matcher.counters.__dict__),
             "optimiser": {
                 "factors": len(g.records) + (1 if g.size else 0),
                 "updates": g.updates,

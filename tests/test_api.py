@@ -8,7 +8,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import LiveServer
-from server_helpers import odometry_json, scan_json, sim_batches, sim_run
+from server_helpers import sim_batches, sim_run
 
 
 @pytest.fixture(scope="module")
