@@ -69,21 +69,31 @@ def grid_to_pixels(grid: OccupancyGrid, mode: RenderMode | str = RenderMode.trin
 
 
 def render_png(grid: OccupancyGrid, overlay=None, mode: RenderMode | str = RenderMode.trinary,
-               overlay_rgb: tuple[int, int, int] = (220, 30, 30)) -> bytes:
-    """PNG bytes of the grid, north up; grey (L) or, with an overlay, RGB.
+               overlay_rgb: tuple[int, int, int] = (220, 30, 30), segments=None,
+               segments_rgb: tuple[int, int, int] = (230, 0, 0), segments_width_px: int = 2) -> bytes:
+    """PNG bytes of the grid, north up; grey (L) or, with an overlay or segments, RGB.
 
     overlay: optional (n, 2) or (n, 3) map-frame positions / poses (m), drawn as a polyline,
     e.g. the trajectory.
+    segments: optional (n, 2, 2) map-frame start and end points (m), each drawn as its own line,
+    e.g. wall landmarks.
     """
     image = Image.fromarray(grid_to_pixels(grid, mode), mode="L")
+    if segments is not None:
+        ends = np.asarray(segments, float)
+        if ends.ndim != 3 or ends.shape[1:] != (2, 2):
+            raise ValueError(f"segments must be (n, 2, 2), got shape {ends.shape}")
+        image = image.convert("RGB")
+        draw = ImageDraw.Draw(image)
+        col, row = _to_pixels(grid, ends.reshape(-1, 2))
+        for c0, r0, c1, r1 in np.column_stack([col, row]).reshape(-1, 4).tolist():
+            draw.line([(c0, r0), (c1, r1)], fill=segments_rgb, width=segments_width_px)
     if overlay is not None:
         pts = np.asarray(overlay, float)
         if pts.ndim != 2 or pts.shape[1] not in (2, 3):
             raise ValueError(f"overlay must be (n, 2) or (n, 3), got shape {pts.shape}")
         image = image.convert("RGB")
-        h = grid.shape[0]
-        col = (pts[:, 0] - grid.origin_xy[0]) / grid.resolution_m - 0.5
-        row = h - 0.5 - (pts[:, 1] - grid.origin_xy[1]) / grid.resolution_m
+        col, row = _to_pixels(grid, pts)
         xy = list(zip(col.tolist(), row.tolist()))
         if len(xy) >= 2:
             ImageDraw.Draw(image).line(xy, fill=overlay_rgb, width=1)
@@ -92,6 +102,13 @@ def render_png(grid: OccupancyGrid, overlay=None, mode: RenderMode | str = Rende
     out = io.BytesIO()
     image.save(out, format="PNG", optimize=False)
     return out.getvalue()
+
+
+def _to_pixels(grid: OccupancyGrid, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Image (column, row) coordinates, float, of map-frame points xy (n, 2+) m; row 0 is north."""
+    col = (xy[:, 0] - grid.origin_xy[0]) / grid.resolution_m - 0.5
+    row = grid.shape[0] - 0.5 - (xy[:, 1] - grid.origin_xy[1]) / grid.resolution_m
+    return col, row
 
 
 def render_pgm(grid: OccupancyGrid, mode: RenderMode | str = RenderMode.trinary) -> bytes:

@@ -1,10 +1,14 @@
-"""Map products rendered from a published snapshot, cached per (snapshot, resolution, format).
+"""Map products rendered from a published snapshot, cached per (snapshot, resolution, format, overlay).
+
+The line map (wall landmarks) is cached per snapshot too: /lines serves it as GeoJSON and
+map.png?overlay=lines draws it.
 
 Rendering runs in the request's thread (plain ``def`` handlers), never in the
 worker; the map modules are imported on first use.
 """
 from __future__ import annotations
 
+import json
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -19,6 +23,14 @@ class MapFormat(str, Enum):
     pgm = "pgm"
     yaml = "yaml"
 
+
+class MapOverlay(str, Enum):
+    """What map.png draws over the grid."""
+
+    lines = "lines"   # the line landmarks, red
+
+
+GEOJSON_MEDIA_TYPE = "application/geo+json"
 
 MEDIA_TYPES = {MapFormat.png: "image/png", MapFormat.pgm: "image/x-portable-graymap",
                MapFormat.yaml: "application/yaml"}
@@ -44,15 +56,41 @@ class MapProducts:
         self._cache: OrderedDict[tuple, object] = OrderedDict()
 
     def render(self, session_id: str, published: Published, cfg: MapConfig, resolution_m: float,
-               fmt: MapFormat) -> MapProduct:
+               fmt: MapFormat, overlay: MapOverlay | None = None) -> MapProduct:
         key = (session_id, published.seq, published.snapshot.version, resolution_m)
-        product = self._cached(key + (fmt,))
+        product = self._cached(key + (fmt, overlay))
         if product is None:
             grid = self._grid(key, published, cfg, resolution_m)
-            product = MapProduct(_render(grid, fmt), (float(grid.origin_xy[0]), float(grid.origin_xy[1])),
-                                 float(grid.resolution_m))
-            self._store(key + (fmt,), product)
+            segments = None
+            if overlay is MapOverlay.lines:
+                from graph.line_map import landmark_endpoints
+
+                segments = landmark_endpoints(self._landmarks(session_id, published))
+            product = MapProduct(_render(grid, fmt, segments),
+                                 (float(grid.origin_xy[0]), float(grid.origin_xy[1])), float(grid.resolution_m))
+            self._store(key + (fmt, overlay), product)
         return product
+
+    def lines_geojson(self, session_id: str, published: Published) -> bytes:
+        """The line landmarks as a GeoJSON FeatureCollection (UTF-8 JSON), map frame, m."""
+        key = (session_id, published.seq, published.snapshot.version, "lines.geojson")
+        body = self._cached(key)
+        if body is None:
+            from graph.line_map import to_geojson
+
+            body = json.dumps(to_geojson(self._landmarks(session_id, published))).encode()
+            self._store(key, body)
+        return body
+
+    def _landmarks(self, session_id: str, published: Published):
+        key = (session_id, published.seq, published.snapshot.version, "landmarks")
+        landmarks = self._cached(key)
+        if landmarks is None:
+            from graph.line_map import line_map_from_snapshot
+
+            landmarks = line_map_from_snapshot(published.snapshot)
+            self._store(key, landmarks)
+        return landmarks
 
     def _grid(self, key: tuple, published: Published, cfg: MapConfig, resolution_m: float):
         grid = self._cached(key)
@@ -77,11 +115,11 @@ class MapProducts:
                 self._cache.popitem(last=False)
 
 
-def _render(grid, fmt: MapFormat) -> bytes:
+def _render(grid, fmt: MapFormat, segments=None) -> bytes:
     from graph.render import render_map_yaml, render_pgm, render_png
 
     if fmt is MapFormat.png:
-        return render_png(grid)
+        return render_png(grid, segments=segments)
     if fmt is MapFormat.pgm:
         return render_pgm(grid)
     return render_map_yaml(grid, "map.pgm").encode()

@@ -9,7 +9,7 @@ from fastapi.responses import PlainTextResponse
 
 from graph.config import MapConfig, SessionConfig
 from server.deps import ManagerDep, ProductsDep
-from server.products import MEDIA_TYPES, MapFormat
+from server.products import MEDIA_TYPES, MapFormat, MapOverlay
 from server.routes import problem_responses
 
 router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["products"])
@@ -17,18 +17,24 @@ router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["products"])
 Resolution = Annotated[float | None, Query(gt=0.005, le=2.0, description="m/cell; default: the session's map.resolution_m")]
 
 
-def _map(session_id: str, manager, products, resolution: float | None, fmt: MapFormat) -> Response:
+Overlay = Annotated[MapOverlay | None, Query(description="draw over the grid: `lines`, the wall landmarks in red")]
+
+
+def _map(session_id: str, manager, products, resolution: float | None, fmt: MapFormat,
+         overlay: MapOverlay | None = None) -> Response:
     worker = manager.worker(session_id)
     cfg: MapConfig = SessionConfig.model_validate(manager.get(session_id).config).map
-    product = products.render(session_id, worker.published, cfg, resolution or cfg.resolution_m, fmt)
+    product = products.render(session_id, worker.published, cfg, resolution or cfg.resolution_m, fmt, overlay)
     return Response(product.body, media_type=MEDIA_TYPES[fmt], headers=product.headers())
 
 
 @router.api_route("/map.png", methods=["GET", "HEAD"], response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"image/png": {}}}})
-def get_map_png(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
-    """Occupancy grid: free light, occupied dark, unknown grey. Origin and resolution in X-Map-* headers."""
-    return _map(session_id, manager, products, resolution, MapFormat.png)
+def get_map_png(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None,
+                overlay: Overlay = None):
+    """Occupancy grid: free light, occupied dark, unknown grey; RGB with an overlay.
+    Origin and resolution in X-Map-* headers."""
+    return _map(session_id, manager, products, resolution, MapFormat.png, overlay)
 
 
 @router.api_route("/map.pgm", methods=["GET", "HEAD"], response_class=Response, responses={
