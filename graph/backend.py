@@ -1,6 +1,6 @@
 """The pose-graph backend: iSAM2 fed only new factors, plus a batch re-optimisation.
 
-Keyframe ``i`` is the GTSAM variable ``X(i)``. Relative-pose factors are
+Keyframe ``i`` is the GTSAM variable ``X(i)``; line landmark ``k`` (optional) is ``L(k)``. Relative-pose factors are
 GTSAM's C++ ``BetweenFactorPose2``; their covariance is in the Pose2 tangent
 space at the measurement (end frame), as GTSAM defines it.
 """
@@ -12,9 +12,10 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import L, X
 
 from graph.errors import GraphError
+from graph.line_factors import FactorTimer, measurement_noise, normalised_landmark, pose_line_factor
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,9 @@ class PoseGraph:
         self.batch_optimisations = 0
         self.optimise_s = 0.0
         self.last_update_ms = 0.0
+        self._landmarks: list[int] = []
+        self.line_factors = 0
+        self.line_timer = FactorTimer()
 
     @property
     def size(self) -> int:
@@ -99,6 +103,25 @@ class PoseGraph:
         self._new_factors.add(f)
         self._all_factors.add(f)
         self._records.append(FactorRecord(i, j, np.asarray(measurement, float), info, kind, robust))
+
+    def add_line_landmark(self, k: int, initial) -> None:
+        """A line landmark L(k): map-frame (ρ m, α rad) with its initial estimate."""
+        self._new_values.insert(L(k), np.asarray(initial, float).reshape(2))
+        self._landmarks.append(k)
+
+    def add_line_observation(self, i: int, k: int, measured, covariance, base2laser,
+                             floor_sigmas=(0.02, 0.017), huber_scale: float | None = 1.345) -> None:
+        """Keyframe i saw landmark k as the laser-frame line ``measured`` (ρ, α) with covariance (2, 2)."""
+        noise = measurement_noise(covariance, floor_sigmas[0], floor_sigmas[1], huber_scale)
+        f = pose_line_factor(X(i), L(k), measured, base2laser, noise, self.line_timer)
+        self._new_factors.add(f)
+        self._all_factors.add(f)
+        self.line_factors += 1
+
+    def line_landmarks(self) -> dict[int, np.ndarray]:
+        """{k: (ρ ≥ 0 m, α rad)} current estimate of every line landmark, map frame."""
+        return {k: normalised_landmark(self._estimate.atPoint2(L(k))) for k in self._landmarks
+                if self._estimate.exists(L(k))}
 
     def update(self, extra_iterations: int = 0) -> None:
         """Hand iSAM2 the new factors and values only, then clear them."""

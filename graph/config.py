@@ -137,6 +137,18 @@ class MapConfig(_Strict):
     log_odds_max: float = Field(4.0, gt=0)
 
 
+class LineLandmarks(_Strict):
+    """Walls as (ρ, α) landmarks in the pose graph (graph.line_factors); off by default."""
+
+    enabled: bool = Field(False, description="extract segments per keyframe and add pose–line factors")
+    floor_sigma_rho_m: float = Field(0.02, gt=0, description="added in quadrature to a segment's ρ sigma")
+    floor_sigma_alpha_rad: float = Field(0.017, gt=0, description="added in quadrature to a segment's α sigma")
+    huber_scale: float = Field(1.345, gt=0, description="robust kernel width, in sigmas")
+    min_length_m: float = Field(0.5, gt=0, description="shorter segments add no factor")
+    match_map: bool = Field(
+        False, description="also match segments against every landmark (re-observed walls); quadratic in Python")
+
+
 class SessionConfig(_Strict):
     """Everything a session can be told; the defaults suit a 2D indoor robot."""
 
@@ -151,6 +163,7 @@ class SessionConfig(_Strict):
     keyframes: Keyframes = Field(default_factory=Keyframes)
     loop_closure: LoopClosure = Field(default_factory=LoopClosure)
     map: MapConfig = Field(default_factory=MapConfig)
+    lines: LineLandmarks = Field(default_factory=LineLandmarks)
     max_odometry_wait_s: float = Field(
         1.0, ge=0,
         description="a scan waits for odometry covering its stamp until a scan this much newer arrives",

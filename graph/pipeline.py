@@ -16,6 +16,8 @@ import numpy as np
 from frontends.calibration import OdometryCalibrator
 from frontends.fusion import covariance_intersection
 from frontends.icp import IcpParams
+from frontends.line_association import AssociationParams, LineMap
+from frontends.lines import extract_segments, transform_segment
 from frontends.odometry import (AlphaNoise, OdometryBuffer, PoseUncertainty, increment_with_covariance,
                                 start_to_end_frame)
 from frontends.pose2d import between, compose, wrap_angle
@@ -25,6 +27,8 @@ from frontends.wheels import WheelImuOdometry
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
+from graph.line_factors import landmark_from_observation
+from graph.line_map import POSE_SIGMA_THETA_RAD, POSE_SIGMA_XY_M
 from graph.local_matching import SubmapMatcher, inverse_psd
 from graph.loops import LoopCloser
 from graph.snapshot import Snapshot
@@ -81,6 +85,8 @@ class SlamPipeline:
         self._scan_kf: list[int] = []            # keyframe node each processed scan hangs from
         self._scan_rel: list[np.ndarray] = []    # pose of the scan in its keyframe
         self._matcher = SubmapMatcher(sm, self._icp)   # owns the local map of recent keyframes
+        self._line_map = LineMap(AssociationParams(match_map=c.lines.match_map))
+        self._line_ids: set[int] = set()         # landmarks already in the graph
         self._last_scan_stamp = -np.inf
         self._version = 0
         self.counters = _Counters()
@@ -157,6 +163,7 @@ class SlamPipeline:
 
         if not self._keyframes:
             node = self._graph.add_first(odom)
+            self._observe_lines(node, np.asarray(odom, float), points_laser, scan.angle_increment)
             self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser)
             self._path_m.append(0.0)
             self._chain.append(np.asarray(odom, float))
@@ -179,6 +186,7 @@ class SlamPipeline:
             kf_pose = self._graph.pose(last.node)
             node = self._graph.add_next(compose(kf_pose, delta))
             self._graph.add_between(last.node, node, delta, inverse_psd(start_to_end_frame(delta, cov)), kind)
+            self._observe_lines(node, compose(kf_pose, delta), points_laser, scan.angle_increment)
             t0 = time.perf_counter()
             self._graph.update()
             self.counters.timings_s["optimisation"] += time.perf_counter() - t0
@@ -251,6 +259,38 @@ class SlamPipeline:
             self._graph.update(extra_iterations=2)
         self.counters.timings_s["optimisation"] += time.perf_counter() - t0
 
+    def _observe_lines(self, node: int, base2map: np.ndarray, points_laser: np.ndarray,
+                       angle_increment: float) -> None:
+        """Walls seen by a new keyframe: landmarks L(k) on first sight, a pose–line factor per sighting.
+
+        Segments are associated in the map frame through the keyframe's current estimate
+        (frontends.line_association); the factors measure them in the laser frame.
+        """
+        lc = self.config.lines
+        if not lc.enabled:
+            return
+        t0 = time.perf_counter()
+        ranges = np.hypot(points_laser[:, 0], points_laser[:, 1])
+        segments = [seg for seg in extract_segments(points_laser, ranges, angle_increment)
+                    if seg.length_m >= lc.min_length_m]
+        laser2map = compose(base2map, self._base2laser)
+        pose_cov = np.diag([POSE_SIGMA_XY_M ** 2, POSE_SIGMA_XY_M ** 2, POSE_SIGMA_THETA_RAD ** 2])
+        # Laser frame -> map frame for association: a2b = laser2map
+        ids = self._line_map.observe([transform_segment(seg, laser2map) for seg in segments], pose_cov, laser2map)
+        for j, k in ids.items():
+            measured = (segments[j].rho, segments[j].alpha)
+            if k not in self._line_ids:
+                self._graph.add_line_landmark(k, landmark_from_observation(base2map, self._base2laser, measured))
+                self._line_ids.add(k)
+            self._graph.add_line_observation(node, k, measured, segments[j].covariance, self._base2laser,
+                                             (lc.floor_sigma_rho_m, lc.floor_sigma_alpha_rad), lc.huber_scale)
+        timings = self.counters.timings_s
+        timings["lines"] = timings.get("lines", 0.0) + time.perf_counter() - t0
+
+    def line_landmarks(self) -> dict[int, np.ndarray]:
+        """{k: (ρ m, α rad)} optimised line landmarks, map frame (empty unless lines are enabled)."""
+        return self._graph.line_landmarks()
+
     def _is_keyframe(self, delta, dt: float) -> bool:
         k = self.config.keyframes
         if dt < k.min_interval_s:
@@ -295,6 +335,8 @@ class SlamPipeline:
                 "total_s": round(g.optimise_s, 4),
             },
             "loop_closures": dict(self._loops.counters.__dict__),
+            "lines": {"landmarks": len(self._line_ids), "factors": g.line_factors,
+                      "factor_time_s": round(g.line_timer.seconds, 4)},
             "odometry_calibration": self._calibration.summary(),
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
         }
