@@ -114,6 +114,7 @@ class IcpParams:
     tolerance_rad: float = 1e-4
     min_inliers: int = 20
     degenerate_ratio: float = 1e-3
+    min_support: float = 0.0      # pairs needed along a direction for full information (0: off)
 
 
 def _gate_schedule(params: IcpParams, it: int) -> float:
@@ -254,9 +255,27 @@ def censi_information(J, src, reference, tgt_idx, theta, params: IcpParams):
     Minv = _safe_inverse(M)
     info = H @ Minv @ H
     info = 0.5 * (info + info.T)
+    if params.min_support > 0 and params.metric is IcpMetric.point_to_line:
+        info = _limit_by_support(info, J, params.min_support)
     evals = np.linalg.eigvalsh(H)
     degenerate = bool(evals[0] <= params.degenerate_ratio * max(evals[-1], 1e-12))
     return info, degenerate
+
+
+def _limit_by_support(info: np.ndarray, J: np.ndarray, min_support: float) -> np.ndarray:
+    """Scale down the information along translation directions few points support.
+
+    For point-to-line rows the translational block of J^T J is sum n n^T, whose
+    eigenvalues count the pairs (in squared-cosine units) that pin each direction.
+    A direction held by a handful of pairs -- door frames along a corridor -- is
+    one mis-association away from a wrong answer, which the independent-noise
+    closed form cannot know: its information is scaled by support / min_support.
+    """
+    evals, evecs = np.linalg.eigh(J[:, :2].T @ J[:, :2])
+    factors = np.sqrt(np.clip(evals / min_support, 0.0, 1.0))
+    t = np.eye(3)
+    t[:2, :2] = (evecs * factors) @ evecs.T
+    return t @ info @ t
 
 
 def _safe_inverse(m: np.ndarray) -> np.ndarray:

@@ -70,6 +70,7 @@ class SlamPipeline:
             max_correspondence_m=sm.max_correspondence_m,
             min_correspondence_m=sm.min_correspondence_m,
             range_sigma_m=sm.range_sigma_m,
+            min_support=sm.min_support,
         )
         self._loops = LoopCloser(c.loop_closure, self._icp, sm.covariance_inflation)
         self._path_m: list[float] = []          # distance travelled to each keyframe

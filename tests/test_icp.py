@@ -149,3 +149,21 @@ def test_recovery_leaves_a_good_match_alone():
     good = match(source, reference, np.zeros(3), params)
     assert good.quality <= RECOVERY["quality_threshold_m2"]
     assert recover_from_local_minimum(source, reference, good, params, **RECOVERY) is good
+
+
+def test_directions_held_by_few_pairs_lose_information():
+    """A corridor whose length is pinned by four pairs (a door frame) keeps its cross-corridor
+    information but trusts its along-corridor fit only in proportion to that support."""
+    from frontends.icp import _limit_by_support
+    rng = np.random.default_rng(0)
+    walls = np.column_stack([np.zeros(200), np.ones(200)])          # normals across the corridor (y)
+    frames = np.column_stack([np.ones(4), np.zeros(4)])             # four pairs along it (x)
+    normals = np.vstack([walls, frames])
+    J = np.column_stack([normals, rng.normal(0.0, 1.0, len(normals))])
+    info = J.T @ J / 0.02 ** 2
+    limited = _limit_by_support(info, J, min_support=10.0)
+    assert limited[1, 1] == pytest.approx(info[1, 1], rel=1e-9)     # 200 pairs: untouched
+    assert limited[0, 0] == pytest.approx(info[0, 0] * 4.0 / 10.0, rel=1e-9)
+    assert limited[2, 2] == pytest.approx(info[2, 2], rel=1e-9)     # heading block left alone
+    full = _limit_by_support(info, J, min_support=4.0)
+    np.testing.assert_allclose(full, info, rtol=1e-9)
