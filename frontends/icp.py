@@ -97,10 +97,6 @@ class IcpResult:
     converged: bool
     degenerate: bool         # the information has a near-null direction (corridor, single wall)
 
-    def with_pose(self, pose) -> "IcpResult":
-        from dataclasses import replace
-        return replace(self, pose=np.asarray(pose, float))
-
 
 @dataclass(frozen=True)
 class IcpParams:
@@ -242,14 +238,12 @@ def censi_information(J, src, reference, tgt_idx, theta, params: IcpParams):
     sigma2 = params.range_sigma_m ** 2
     R = rotation(theta)
     u_src = src / np.maximum(np.linalg.norm(src, axis=1, keepdims=True), 1e-9)      # source beam directions
-    ref_pts = reference.points[tgt_idx]
     if params.metric is IcpMetric.point_to_line:
         n = reference.normals[tgt_idx]
         a2 = np.einsum("ij,ij->i", n, u_src @ R.T) ** 2 + 1.0  # source range + reference point noise along n
         A = J * np.sqrt(a2)[:, None]
     else:
         A = J * np.sqrt(2.0)
-    del ref_pts
     H = 2.0 * J.T @ J
     M = 4.0 * sigma2 * (A.T @ A)
     Minv = _safe_inverse(M)

@@ -38,6 +38,24 @@ class LineMapParams:
     min_length_m: float = 0.5
 
 
+ASSOCIATION_POSE_COV = np.diag([POSE_SIGMA_XY_M ** 2, POSE_SIGMA_XY_M ** 2, POSE_SIGMA_THETA_RAD ** 2])
+
+
+def observe_keyframe(line_map: LineMap, points_laser: np.ndarray, angle_increment: float, laser2map,
+                     params: ExtractionParams = ExtractionParams(), min_length_m: float = 0.0):
+    """Segments of one keyframe's returns and their landmark ids.
+
+    points_laser (m, 2) beam-ordered returns, laser frame, m; laser2map (3,).
+    Returns (segments in the laser frame, {segment index: landmark id}).
+    """
+    pts = np.asarray(points_laser, float).reshape(-1, 2)
+    ranges = np.hypot(pts[:, 0], pts[:, 1])
+    segments = [seg for seg in extract_segments(pts, ranges, angle_increment, params) if seg.length_m >= min_length_m]
+    # Laser frame -> map frame for association: the segment is given in the laser frame, a2b = laser2map
+    ids = line_map.observe([transform_segment(seg, laser2map) for seg in segments], ASSOCIATION_POSE_COV, laser2map)
+    return segments, ids
+
+
 def line_map_from_snapshot(snapshot: Snapshot, params: ExtractionParams = ExtractionParams(),
                            association: AssociationParams = AssociationParams(),
                            keep: LineMapParams = LineMapParams()) -> list[LineLandmark]:
@@ -49,16 +67,12 @@ def line_map_from_snapshot(snapshot: Snapshot, params: ExtractionParams = Extrac
     if poses.shape[0] != len(snapshot.keyframe_points):
         raise ValueError(f"{poses.shape[0]} keyframe poses but {len(snapshot.keyframe_points)} point sets")
     laser2map = compose(poses, np.broadcast_to(np.asarray(snapshot.base2laser, float), poses.shape))
-    pose_cov = np.diag([POSE_SIGMA_XY_M ** 2, POSE_SIGMA_XY_M ** 2, POSE_SIGMA_THETA_RAD ** 2])
     # Adjacent-frame association only: matching every segment against the whole map is
     # quadratic in Python; re-observed walls are fused afterwards, vectorised
     line_map = LineMap(replace(association, match_map=False))
     for pose, points in zip(laser2map, snapshot.keyframe_points):
         pts = np.asarray(points, float).reshape(-1, 2)
-        ranges = np.hypot(pts[:, 0], pts[:, 1])
-        segments = extract_segments(pts, ranges, beam_increment(pts), params)
-        # Laser frame -> map frame: the segment is given in the laser frame, a2b = laser2map
-        line_map.observe([transform_segment(seg, pose) for seg in segments], pose_cov, pose)
+        observe_keyframe(line_map, pts, beam_increment(pts), pose, params)
     landmarks = merge_duplicates(line_map.landmarks, association)
     return [lm for lm in landmarks
             if lm.n_observations >= keep.min_observations or _length_m(lm) > keep.min_length_m]
@@ -213,5 +227,5 @@ def _length_m(lm: LineLandmark) -> float:
     return float(np.hypot(*(lm.endpoints[1] - lm.endpoints[0])))
 
 
-__all__ = ["LineMapParams", "merge_duplicates", "POSE_SIGMA_THETA_RAD", "POSE_SIGMA_XY_M", "beam_increment",
+__all__ = ["ASSOCIATION_POSE_COV", "observe_keyframe", "LineMapParams", "merge_duplicates", "POSE_SIGMA_THETA_RAD", "POSE_SIGMA_XY_M", "beam_increment",
            "landmark_endpoints", "line_map_from_snapshot", "to_geojson"]

@@ -92,6 +92,7 @@ class SubmapMatcher:
         return float(err @ inverse_psd(cov) @ err) <= self.cfg.odometry_gate_chi2
 
     def _icp_near(self, points_base, guess) -> IcpResult | None:
+        """ICP from the guess with a tight association gate: the fit in the guess's own basin."""
         tight = replace(self.icp, max_correspondence_m=1.5 * self.icp.min_correspondence_m)
         try:
             return icp_match(points_base, self.reference, guess, tight)
@@ -121,14 +122,10 @@ class SubmapMatcher:
         # corridor into clutter; refine from the guess with a tight gate and keep the better
         step = result.pose - np.asarray(guess)
         if np.hypot(step[0], step[1]) > sm.basin_check_m or abs(wrap_angle(step[2])) > sm.basin_check_rad:
-            tight = replace(self.icp, max_correspondence_m=1.5 * self.icp.min_correspondence_m)
-            try:
-                near = icp_match(points_base, self.reference, guess, tight)
-                if score_match(near) < score_match(result):
-                    result = near
-                    self.counters.basin_refined += 1
-            except DegenerateMatch:
-                pass
+            near = self._icp_near(points_base, guess)
+            if near is not None and score_match(near) < score_match(result):
+                result = near
+                self.counters.basin_refined += 1
         return result
 
     def _warm_start(self, points_base, guess, cov_guess, widen: bool) -> IcpResult | None:
@@ -139,8 +136,8 @@ class SubmapMatcher:
         """
         sm = self.cfg
         if self._grid is None:
-            self._grid = build_likelihood_grid(self.reference.points, resolution_m=0.05,
-                                                         sigma_m=0.05, margin_m=1.0)
+            self._grid = build_likelihood_grid(self.reference.points, resolution_m=0.05, sigma_m=0.05,
+                                               margin_m=1.0)
         sig_xy = float(np.sqrt(max(cov_guess[0, 0], cov_guess[1, 1], 0.0)))
         sig_th = float(np.sqrt(max(cov_guess[2, 2], 0.0)))
         win_xy = float(np.clip(3.0 * sig_xy, 0.2, sm.warm_start_max_m))

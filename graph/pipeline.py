@@ -17,7 +17,6 @@ from frontends.calibration import OdometryCalibrator
 from frontends.fusion import covariance_intersection
 from frontends.icp import IcpParams
 from frontends.line_association import AssociationParams, LineMap
-from frontends.lines import extract_segments, transform_segment
 from frontends.odometry import (AlphaNoise, OdometryBuffer, PoseUncertainty, increment_with_covariance,
                                 start_to_end_frame)
 from frontends.pose2d import between, compose, wrap_angle
@@ -28,7 +27,7 @@ from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
 from graph.line_factors import landmark_from_observation
-from graph.line_map import POSE_SIGMA_THETA_RAD, POSE_SIGMA_XY_M
+from graph.line_map import observe_keyframe
 from graph.local_matching import SubmapMatcher, inverse_psd
 from graph.loops import LoopCloser
 from graph.snapshot import Snapshot
@@ -271,13 +270,8 @@ class SlamPipeline:
         if not lc.enabled:
             return
         t0 = time.perf_counter()
-        ranges = np.hypot(points_laser[:, 0], points_laser[:, 1])
-        segments = [seg for seg in extract_segments(points_laser, ranges, angle_increment)
-                    if seg.length_m >= lc.min_length_m]
-        laser2map = compose(base2map, self._base2laser)
-        pose_cov = np.diag([POSE_SIGMA_XY_M ** 2, POSE_SIGMA_XY_M ** 2, POSE_SIGMA_THETA_RAD ** 2])
-        # Laser frame -> map frame for association: a2b = laser2map
-        ids = self._line_map.observe([transform_segment(seg, laser2map) for seg in segments], pose_cov, laser2map)
+        segments, ids = observe_keyframe(self._line_map, points_laser, angle_increment,
+                                         compose(base2map, self._base2laser), min_length_m=lc.min_length_m)
         for j, k in ids.items():
             measured = (segments[j].rho, segments[j].alpha)
             if k not in self._line_ids:
