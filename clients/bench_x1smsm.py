@@ -203,6 +203,7 @@ def bench_on_environments(envs: Sequence[Environment], repetitions: int, seed: i
     angles = -math.pi + (2 * math.pi / N_RAYS) * np.arange(N_RAYS)
     icp_params = IcpParams()
     rows, skipped = [], 0
+    emit(TABLE_HEADER)
     for sigma_m in sigmas_m_m:
         for sigma_r in sigmas_r_m:
             stats = {m: {"reduced": 0, "pos": [], "rot": [], "time_s": 0.0} for m in METHODS}

@@ -174,6 +174,16 @@ def _bench_pso_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_x1smsm_command(args: argparse.Namespace) -> int:
+    # Imported here: the bench code loads only for this command
+    from clients.bench_x1smsm import bench_x1smsm, headline
+
+    report = bench_x1smsm(shared=args.shared, environments=args.environments, repetitions=args.repetitions,
+                          seed=args.seed, emit=lambda line: print(line, flush=True))
+    print(json.dumps(headline(report)))
+    return 0
+
+
 def _add_bench_commands(commands) -> None:
     """``cairn bench slam`` and ``cairn bench pso``."""
     bench = commands.add_parser("bench", help="benchmarks (slam: the shared logs; pso: line-map alignment)")
@@ -214,6 +224,22 @@ def _add_bench_commands(commands) -> None:
     p.add_argument("--trials", type=_positive_int, default=50, metavar="N", help="trials (default 50)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.set_defaults(run=_bench_pso_command)
+    p = benches.add_parser(
+        "x1smsm", help="seed 004 §6.1: X1SMSM vs ICP, scan-to-map-scan matching in environments from the shared logs",
+        description="Environments from scans of SHARED/data/carmen/{intel,aces}-corrected.log.gz (each closed by an "
+                    "arc, seed 004 §6.1); per sigma_R in {0.03, 0.05, 0.10, 0.20} m, sigma_M in {0, 0.05} m, "
+                    "environment and repetition: a true pose inside, a 360-ray scan with range noise sigma_R, the "
+                    "map with vertex noise sigma_M, a guess off by U(+-0.2 m) and U(+-pi/4). Prints a row per "
+                    "sigma and method (share of cases whose pose error fell, mean errors, ms per pose) and last "
+                    "one JSON object with those figures.")
+    p.add_argument("--shared", default=None, metavar="PATH",
+                   help="the shared folder with data/carmen/ (default: ../shared beside the checkout)")
+    p.add_argument("--environments", type=_positive_int, default=10, metavar="N",
+                   help="environments per log (default 10)")
+    p.add_argument("--repetitions", type=_positive_int, default=3, metavar="E",
+                   help="cases per environment and noise level (default 3)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.set_defaults(run=_bench_x1smsm_command)
 
 
 def build_parser() -> argparse.ArgumentParser:
