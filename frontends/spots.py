@@ -154,6 +154,8 @@ class SpotLaser:
     phi_rad: float
     beta_rad: float
     camera_id: str
+    origin_base: np.ndarray = field(init=False, repr=False, compare=False)      # (3,) emitter, base frame, m
+    direction_base: np.ndarray = field(init=False, repr=False, compare=False)   # (3,) unit beam direction
 
     def __post_init__(self):
         _finite("position_m", self.position_m, (2,))
@@ -161,17 +163,11 @@ class SpotLaser:
         _finite("phi_rad", self.phi_rad)
         if not abs(float(_finite("beta_rad", self.beta_rad))) < math.pi / 2:
             raise SpotError("beta_rad", f"must be within (-pi/2, pi/2), got {self.beta_rad!r}")
-
-    @property
-    def origin_base(self) -> np.ndarray:
-        """(3,) emitter in the base frame, m."""
-        return np.array([*self.position_m, self.elevation_m], float)
-
-    @property
-    def direction_base(self) -> np.ndarray:
-        """(3,) unit beam direction in the base frame: (cos β cos φ, cos β sin φ, -sin β)."""
         cb = math.cos(self.beta_rad)
-        return np.array([cb * math.cos(self.phi_rad), cb * math.sin(self.phi_rad), -math.sin(self.beta_rad)])
+        object.__setattr__(self, "origin_base", np.array([*self.position_m, self.elevation_m], float))
+        # (cos β cos φ, cos β sin φ, -sin β): azimuth φ, tilted down by β
+        object.__setattr__(self, "direction_base", np.array(
+            [cb * math.cos(self.phi_rad), cb * math.sin(self.phi_rad), -math.sin(self.beta_rad)]))
 
     def spot_base(self, range_m: float) -> np.ndarray:
         """(3,) the spot at range l along the beam, base frame, m."""
@@ -239,21 +235,21 @@ def beam_range(pose, laser: SpotLaser, wall, jacobian: bool = False):
     n·(t + R(θ)(o + l d)) = ρ, so l = (ρ - n·(t + R o)) / (n·R d). With ``jacobian``, also
     dl/d(x, y, θ) (3,). Raises SpotError("wall") if the beam runs parallel to or away from the wall.
     """
-    x, y, th = (float(v) for v in pose)
-    rho, alpha = (float(v) for v in wall)
-    n = np.array([math.cos(alpha), math.sin(alpha)])
-    c, s = math.cos(th), math.sin(th)
-    rot, turn = np.array([[c, -s], [s, c]]), np.array([[-s, -c], [c, -s]])   # R(θ), dR/dθ
-    o, d = laser.origin_base[:2], laser.direction_base[:2]
-    a = rho - n @ (np.array([x, y]) + rot @ o)
-    b = n @ rot @ d
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+    rho, alpha = float(wall[0]), float(wall[1])
+    nx, ny, c, s = math.cos(alpha), math.sin(alpha), math.cos(th), math.sin(th)
+    (ox, oy, _), (dx, dy, _) = laser.origin_base, laser.direction_base
+    # n·R(θ) v and n·R'(θ) v, R' = dR/dθ
+    nr_x, nr_y = nx * c + ny * s, -nx * s + ny * c
+    a = rho - nx * x - ny * y - (nr_x * ox + nr_y * oy)
+    b = nr_x * dx + nr_y * dy
     if abs(b) < 1e-9 or a / b <= 0.0:
         raise SpotError("wall", f"the beam does not reach the wall (rho={rho:.3f} m, alpha={alpha:.3f} rad)")
     l = a / b
     if not jacobian:
         return l
-    # dl = (da - l db) / b with da = -n·dt - n·dR o dθ, db = n·dR d dθ
-    dl = np.array([-n[0], -n[1], -n @ turn @ o - l * (n @ turn @ d)]) / b
+    # dl = (da - l db) / b with da = -n·dt - n·R' o dθ, db = n·R' d dθ; n·R' v = nr_y vx - nr_x vy
+    dl = np.array([-nx, -ny, -(nr_y * ox - nr_x * oy) - l * (nr_y * dx - nr_x * dy)]) / b
     return l, dl
 
 
