@@ -54,7 +54,7 @@ class X1smsmParams:
     theta_bound_rad: float = math.pi / 4
     sigma_real_m: float = 0.05           # σ̂R, σ̂V: noise estimates for the terminal condition
     sigma_map_m: float = 0.0
-    terminal_sigmas: float = 1.0         # terminal: CAER / Ns <= k * (σ̂R + σ̂V) + floor (§6.1)
+    terminal_sigmas: float = 1.5         # terminal: CAER / Ns <= k * (σ̂R + σ̂V) + floor (§6.1)
     terminal_floor_m: float = 0.01
     max_recoveries: int = 6              # restarts before giving up (then: the least-CAER pose seen)
     inclusion_factor: float = 3.0        # position law uses rays with |ΔS| <= factor * median |ΔS| (0: all)
