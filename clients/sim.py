@@ -304,3 +304,54 @@ def simulate_run(plan: FloorPlan, n_scans: int, rng: np.random.Generator,
                   for lp, t in zip(laser_poses, stamps))
     odom_poses = drift_odometry(true_poses, rng, noise_level)
     return SimRun(stamps, true_poses, odom_poses, scans, plan, base2laser)
+
+
+# Camera spots (seed 001)
+
+@dataclass(frozen=True)
+class SimSpot:
+    """One simulated camera spot: stamp s, laser id, pixel (u, v) px, range l m, and the wall index hit."""
+
+    stamp: float
+    laser_id: str
+    u_px: float
+    v_px: float
+    range_m: float
+    wall: int
+
+
+def simulate_spots(walls: np.ndarray, base2map, stamp: float, rig, rng: np.random.Generator, *,
+                   sigma_px: float = 0.5, sigma_range_m: float = 0.005, max_range_m: float = 10.0) -> list[SimSpot]:
+    """The spots every laser of ``rig`` (frontends.spots.SpotRig) makes on the walls from one base pose.
+
+    Each beam's horizontal trace is cast against the wall segments (s, 4); its wall gives the exact
+    (u, v, l) by seed 001 eq. (3.24), then Gaussian pixel and range noise. A beam that meets no wall
+    within ``max_range_m``, reaches the floor first, or images outside the picture gives no spot.
+    """
+    from frontends.spots import SpotError, measure, wall_lines
+
+    lines = wall_lines(walls)
+    out = []
+    for laser_id, laser in rig.lasers.items():
+        origin_map = compose(np.asarray(base2map, float), np.array([laser.position_m[0], laser.position_m[1], 0.0]))
+        heading = float(np.arctan2(laser.direction_base[1], laser.direction_base[0]))
+        horizontal = float(np.hypot(laser.direction_base[0], laser.direction_base[1]))
+        per_wall = np.array([cast_rays(walls[i:i + 1], origin_map, np.array([heading]), max_range_m)[0]
+                             for i in range(len(walls))])
+        if not np.isfinite(per_wall).any():
+            continue
+        wall = int(np.argmin(per_wall))
+        range_m = float(per_wall[wall]) / horizontal
+        if laser.elevation_m + range_m * laser.direction_base[2] < 0.0:
+            continue                                         # the beam meets the floor first
+        try:
+            u, v, l = measure(base2map, rig, laser_id, lines[wall])
+        except SpotError:
+            continue
+        u, v = u + rng.normal(0.0, sigma_px), v + rng.normal(0.0, sigma_px)
+        camera = rig.camera_of(laser_id)
+        if not camera.contains(u, v):
+            continue
+        out.append(SimSpot(float(stamp), laser_id, float(u), float(v), float(l + rng.normal(0.0, sigma_range_m)),
+                           wall))
+    return out

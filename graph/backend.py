@@ -118,6 +118,19 @@ class PoseGraph:
         self._all_factors.add(f)
         self.line_factors += 1
 
+    def add_factor(self, factor: gtsam.NonlinearFactor) -> None:
+        """Any other factor on the graph's variables (camera spots); kept for batch re-optimisation."""
+        self._new_factors.add(factor)
+        self._all_factors.add(factor)
+
+    @staticmethod
+    def pose_key(i: int) -> int:
+        return X(i)
+
+    @staticmethod
+    def line_key(k: int) -> int:
+        return L(k)
+
     def line_landmarks(self) -> dict[int, np.ndarray]:
         """{k: (ρ ≥ 0 m, α rad)} current estimate of every line landmark, map frame."""
         return {k: normalised_landmark(self._estimate.atPoint2(L(k))) for k in self._landmarks

@@ -7,9 +7,10 @@ from __future__ import annotations
 
 from enum import Enum
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from frontends.fusion import CiCriterion
+from frontends.spots import PinholeCamera, SpotError, SpotLaser, SpotRig
 
 
 class _Strict(BaseModel):
@@ -152,6 +153,95 @@ class LineLandmarks(_Strict):
         False, description="also match segments against every landmark (re-observed walls); quadratic in Python")
 
 
+class CameraConfig(_Strict):
+    """A pinhole camera on the base (seed 001 §2.5): intrinsics fx/fy/cx/cy in px, or a focal length and
+    pixel pitch (square pixels, principal point at the image centre); its pose in the base frame."""
+
+    width_px: int = Field(gt=0)
+    height_px: int = Field(gt=0)
+    fx_px: float | None = Field(None, gt=0)
+    fy_px: float | None = Field(None, gt=0)
+    cx_px: float | None = None
+    cy_px: float | None = None
+    focal_length_m: float | None = Field(None, gt=0, description="with pixel_pitch_m, instead of fx/fy/cx/cy")
+    pixel_pitch_m: float | None = Field(None, gt=0)
+    position_m: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="optical centre, base frame")
+    yaw_rad: float = Field(0.0, description="optical axis azimuth, counter-clockwise from base x")
+    pitch_rad: float = Field(0.0, description="optical axis tilt, down positive")
+
+    def build(self) -> PinholeCamera:
+        pose = {"position_m": self.position_m, "yaw_rad": self.yaw_rad, "pitch_rad": self.pitch_rad}
+        intrinsics = (self.fx_px, self.fy_px, self.cx_px, self.cy_px)
+        if self.focal_length_m is not None or self.pixel_pitch_m is not None:
+            if self.focal_length_m is None or self.pixel_pitch_m is None or any(v is not None for v in intrinsics):
+                raise SpotError("focal_length_m", "give focal_length_m and pixel_pitch_m together, "
+                                                  "and then no fx_px/fy_px/cx_px/cy_px")
+            return PinholeCamera.from_focal_length(self.focal_length_m, self.pixel_pitch_m, self.width_px,
+                                                   self.height_px, **pose)
+        for name, value in zip(("fx_px", "fy_px", "cx_px", "cy_px"), intrinsics):
+            if value is None:
+                raise SpotError(name, "is required (or give focal_length_m and pixel_pitch_m)")
+        return PinholeCamera(*intrinsics, self.width_px, self.height_px, **pose)
+
+
+class SpotLaserConfig(_Strict):
+    """A spot laser's mounting on the base (seed 001 §2.7): where it sits and where its beam points."""
+
+    position_m: tuple[float, float] = Field((0.0, 0.0), description="emitter in the base plane, m")
+    elevation_m: float = Field(0.0, description="Z_L, emitter height above the base origin, m")
+    phi_rad: float = Field(0.0, description="φ, beam azimuth counter-clockwise from base x")
+    beta_rad: float = Field(0.0, description="β, beam tilt below horizontal")
+    camera_id: str = Field("camera", description="the camera imaging this laser's spot")
+
+
+class SpotConfig(_Strict):
+    """Camera-spot measurements (seed 001): the rig, the noise defaults, and an optional known wall map.
+
+    A spot becomes a factor when it can be put on a wall: a wall of ``walls`` (map-frame segments,
+    for localisation in a known building) or, with lines enabled, a line landmark.
+    """
+
+    cameras: dict[str, CameraConfig] = Field(default_factory=dict)
+    lasers: dict[str, SpotLaserConfig] = Field(default_factory=dict)
+    walls: list[tuple[float, float, float, float]] = Field(
+        default_factory=list, description="known walls (x0, y0, x1, y1), map frame, m")
+    sigma_px: float = Field(1.0, gt=0, description="pixel noise when a spot gives none")
+    sigma_range_m: float = Field(0.01, gt=0, description="range noise when a spot gives none")
+    wall_gate_m: float = Field(0.3, gt=0, description="a spot further than this from every wall stays unassociated")
+    huber_scale: float = Field(1.345, gt=0, description="robust kernel width, in sigmas")
+
+    @model_validator(mode="after")
+    def _rig_is_consistent(self) -> "SpotConfig":
+        self.rig()
+        return self
+
+    def rig(self) -> SpotRig:
+        """The frontends' rig; a bad value raises ValueError naming its field."""
+        try:
+            cameras = {}
+            for cid, cam in self.cameras.items():
+                try:
+                    cameras[cid] = cam.build()
+                except SpotError as exc:
+                    raise SpotError(f"cameras.{cid}.{exc.field}", _message(exc)) from None
+            lasers = {}
+            for lid, laser in self.lasers.items():
+                try:
+                    lasers[lid] = SpotLaser(laser.position_m, laser.elevation_m, laser.phi_rad, laser.beta_rad,
+                                            laser.camera_id)
+                except SpotError as exc:
+                    raise SpotError(f"lasers.{lid}.{exc.field}", _message(exc)) from None
+            return SpotRig(cameras, lasers)
+        except SpotError as exc:
+            raise ValueError(str(exc)) from None
+
+
+def _message(exc: SpotError) -> str:
+    """A SpotError's text without its leading field name."""
+    text = str(exc)
+    return text[len(exc.field) + 2:] if text.startswith(f"{exc.field}: ") else text
+
+
 class SessionConfig(_Strict):
     """Everything a session can be told; the defaults suit a 2D indoor robot."""
 
@@ -167,6 +257,7 @@ class SessionConfig(_Strict):
     loop_closure: LoopClosure = Field(default_factory=LoopClosure)
     map: MapConfig = Field(default_factory=MapConfig)
     lines: LineLandmarks = Field(default_factory=LineLandmarks)
+    spots: SpotConfig = Field(default_factory=SpotConfig)
     max_odometry_wait_s: float = Field(
         1.0, ge=0,
         description="a scan waits for odometry covering its stamp until a scan this much newer arrives",

@@ -6,6 +6,7 @@ server can rebuild a session by replaying its measurement log.
 """
 from __future__ import annotations
 
+import bisect
 import logging
 import time
 from collections import deque
@@ -21,6 +22,7 @@ from frontends.odometry import (AlphaNoise, OdometryBuffer, PoseUncertainty, inc
                                 start_to_end_frame)
 from frontends.pose2d import between, compose, wrap_angle
 from frontends.scan import LaserScan
+from frontends.spots import SpotMeasurement
 from frontends.submap import OrientedScan, assemble_reference, orient_scan
 from frontends.wheels import WheelImuOdometry
 from graph.backend import PoseGraph
@@ -31,6 +33,7 @@ from graph.line_map import observe_keyframe
 from graph.local_matching import SubmapMatcher, inverse_psd
 from graph.loops import LoopCloser
 from graph.snapshot import Snapshot
+from graph.spot_map import SpotAssociator, SpotRecord
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +55,8 @@ class _Counters:
     scans_received: int = 0
     scans_processed: int = 0
     scans_without_odometry: int = 0
+    spots_received: int = 0
+    spots_before_first_scan: int = 0
     timings_s: dict = field(default_factory=lambda: {"scan_matching": 0.0, "fusion": 0.0, "optimisation": 0.0})
 
 
@@ -87,6 +92,10 @@ class SlamPipeline:
         self._matcher = SubmapMatcher(sm, self._icp)   # owns the local map of recent keyframes
         self._line_map = LineMap(AssociationParams(match_map=c.lines.match_map))
         self._line_ids: set[int] = set()         # landmarks already in the graph
+        self._spots = SpotAssociator(c.spots)
+        self._pending_spots: list[tuple[float, int, SpotMeasurement, float | None, float | None]] = []
+        self._spot_records: list[SpotRecord] = []
+        self._scan_odom: list[np.ndarray] = []   # odometry pose at each processed scan, for spot offsets
         self._last_scan_stamp = -np.inf
         self._version = 0
         self.counters = _Counters()
@@ -129,7 +138,26 @@ class SlamPipeline:
         self.counters.scans_received += 1
         self._drain()
 
+    def add_spot(self, stamp: float, laser_id: str, u_px: float, v_px: float, range_m: float,
+                 sigma_px: float | None = None, sigma_range_m: float | None = None) -> None:
+        """A laser spot imaged at pixel (u, v) with the laser's range (seed 001 eq. 3.24).
+
+        Raises SpotError naming the field when the session's rig cannot take it (unknown laser,
+        pixel outside the image, range not positive). Processed once a scan at or after its stamp is.
+        """
+        spot = SpotMeasurement(laser_id, float(u_px), float(v_px), float(range_m))
+        self._spots.check(spot)
+        bisect.insort(self._pending_spots, (float(stamp), self.counters.spots_received, spot, sigma_px,
+                                            sigma_range_m), key=lambda item: item[:2])
+        self.counters.spots_received += 1
+        self._drain()
+
     def _drain(self) -> None:
+        self._drain_scans()
+        if self._pending_spots and self._scan_stamps:
+            self._process_spots()
+
+    def _drain_scans(self) -> None:
         wait = self.config.max_odometry_wait_s
         while self._pending:
             scan = self._pending[0]
@@ -148,8 +176,38 @@ class SlamPipeline:
                 break
 
     # ------------------------------------------------------------- processing
+    def _process_spots(self) -> None:
+        """Spots up to the last processed scan: anchor each to a keyframe, find its wall, add its factor."""
+        last = self._scan_stamps[-1]
+        added = False
+        while self._pending_spots and self._pending_spots[0][0] <= last:
+            stamp, _, spot, sigma_px, sigma_range_m = self._pending_spots.pop(0)
+            i = bisect.bisect_right(self._scan_stamps, stamp) - 1
+            if i < 0:
+                self.counters.spots_before_first_scan += 1
+                continue
+            # Base pose at the spot's stamp in scan i's keyframe: the scan's offset, then odometry
+            rel = self._scan_rel[i]
+            if stamp > self._scan_stamps[i] and self._odom.covers(stamp):
+                rel = compose(rel, between(self._scan_odom[i], self._odom.interpolate(stamp)[0]))
+            node = self._scan_kf[i]
+            base2map = compose(self._graph.pose(node), rel)
+            landmarks = ({k: (self._graph.line_key(k), line) for k, line in self._graph.line_landmarks().items()}
+                         if self.config.lines.enabled else {})
+            record, factor = self._spots.observe(stamp, spot, sigma_px, sigma_range_m, node,
+                                                 self._graph.pose_key(node), rel, base2map, landmarks)
+            self._spot_records.append(record)
+            if factor is not None:
+                self._graph.add_factor(factor)
+                added = True
+        if added:
+            t0 = time.perf_counter()
+            self._graph.update()
+            self.counters.timings_s["optimisation"] += time.perf_counter() - t0
+
     def _process(self, scan: LaserScan, odom: np.ndarray, odom_cov) -> None:
         self._last_scan_stamp = scan.stamp
+        self._scan_odom.append(np.asarray(odom, float))
         sm = self.config.scan_matching
         points_laser = scan.points(max_range_m=self.config.map.max_range_m)
         r = np.hypot(points_laser[:, 0], points_laser[:, 1])
@@ -332,6 +390,11 @@ class SlamPipeline:
             "loop_closures": dict(self._loops.counters.__dict__),
             "lines": {"landmarks": len(self._line_ids), "factors": g.line_factors,
                       "factor_time_s": round(g.line_timer.seconds, 4)},
+            "spots": {"received": c.spots_received, "pending": len(self._pending_spots),
+                      "processed": len(self._spot_records),
+                      "factors": sum(r.has_factor for r in self._spot_records),
+                      "before_first_scan": c.spots_before_first_scan,
+                      "factor_time_s": round(self._spots.timer.seconds, 4)},
             "odometry_calibration": self._calibration.summary(),
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
         }
@@ -360,5 +423,6 @@ class SlamPipeline:
             keyframe_points=tuple(kf.points_laser for kf in self._keyframes),
             base2laser=self._base2laser.copy(),
             edges=edges,
+            spots=tuple(r.to_map(kf_poses[r.node]) for r in self._spot_records),
             status=self.status(),
         )

@@ -33,6 +33,7 @@ class Snapshot:
     keyframe_points tuple of k arrays (m_i, 2): returned beams, laser frame, m
     base2laser    (3,)      laser pose in the base frame
     edges         tuple of Edge between keyframes (for g2o export)
+    spots         tuple of dicts, one per processed camera spot, map frame (graph.spot_map.SpotRecord.to_map)
     status        JSON-able counters and optimiser figures
     """
 
@@ -44,6 +45,7 @@ class Snapshot:
     keyframe_points: tuple
     base2laser: np.ndarray
     edges: tuple = ()
+    spots: tuple = ()
     status: dict[str, Any] = field(default_factory=dict)
 
     @property

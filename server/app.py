@@ -9,7 +9,7 @@ from server import problems
 from server.limits import BodySizeLimit
 from server.manager import SessionManager
 from server.products import MapProducts
-from server.routes import batches, health, lines, maps, sessions, trajectory
+from server.routes import batches, health, lines, maps, sessions, spots, trajectory
 from server.settings import Settings, get_settings
 from server.store import SqliteStore
 from server.worker import PipelineFactory, default_pipeline
@@ -58,6 +58,6 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     app.state.products = MapProducts()
     problems.install(app)
     app.add_middleware(BodySizeLimit, max_body_bytes=settings.max_body_bytes)
-    for module in (sessions, batches, trajectory, maps, lines, health):
+    for module in (sessions, batches, trajectory, maps, lines, spots, health):
         app.include_router(module.router)
     return app

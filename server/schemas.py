@@ -12,6 +12,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from frontends.spots import SpotError, SpotMeasurement, SpotRig
 from graph.config import SessionConfig
 from server.errors import FieldError, LimitExceeded
 from server.settings import Settings
@@ -164,6 +165,21 @@ class ImuIn(_In):
     yaw_rate: float = Field(description="rad/s, counter-clockwise positive")
 
 
+class SpotIn(_In):
+    """A laser spot imaged by the session's camera (seed 001 eq. 3.24): its pixel centre and the laser's range.
+
+    The laser and its camera are in the session's ``spots`` config; pixels must lie inside that camera's image.
+    """
+
+    stamp: float = Field(ge=0, description="s")
+    laser_id: str = Field(min_length=1, max_length=100, description="a laser of the session's spots.lasers")
+    u: float = Field(description="pixel column of the spot centre, px")
+    v: float = Field(description="pixel row of the spot centre, px")
+    range: float = Field(gt=0, description="the spot laser's measured range l, m")
+    sigma_px: float | None = Field(None, gt=0, description="pixel noise, px (default: spots.sigma_px)")
+    sigma_range: float | None = Field(None, gt=0, description="range noise, m (default: spots.sigma_range_m)")
+
+
 class BatchIn(_In):
     """Measurements to append to a session. Inside a batch each stream's stamps strictly increase,
     and each stream's first stamp must be newer than the last one the session accepted.
@@ -177,6 +193,7 @@ class BatchIn(_In):
     scans: list[ScanIn] = Field(default_factory=list)
     wheels: list[WheelTicksIn] = Field(default_factory=list, description="raw encoder counts, instead of odometry")
     imu: list[ImuIn] = Field(default_factory=list, description="yaw rates, with wheels")
+    spots: list[SpotIn] = Field(default_factory=list, description="camera-imaged laser spots")
 
     def field_errors(self) -> list[FieldError]:
         """Every rule the types cannot say: stamp order per stream, one odometry source, range limits,
@@ -196,13 +213,38 @@ class BatchIn(_In):
                         " stamps must strictly increase within a stream"))
         for i, scan in enumerate(self.scans):
             errors.extend(scan.field_errors(f"scans[{i}]"))
+        # Several lasers may be imaged in one frame: spot stamps strictly increase per laser
+        last: dict[str, tuple[int, float]] = {}
+        for k, spot in enumerate(self.spots):
+            if spot.laser_id in last and spot.stamp <= last[spot.laser_id][1]:
+                j, stamp = last[spot.laser_id]
+                errors.append(FieldError(f"spots[{k}].stamp", f"{spot.stamp!r} is not after spots[{j}].stamp "
+                                                              f"{stamp!r} of the same laser {spot.laser_id!r}"))
+            last[spot.laser_id] = (k, spot.stamp)
         return errors
 
     def payload(self) -> dict[str, Any]:
         """What the store keeps: the measurements, without the batch id."""
-        payload = self.model_dump(mode="json", include={"odometry", "scans", "wheels", "imu"})
+        payload = self.model_dump(mode="json", include={"odometry", "scans", "wheels", "imu", "spots"})
         # Absent raw streams stay absent, so pose batches keep the digest they always had
         return {k: v for k, v in payload.items() if v or k in ("odometry", "scans")}
+
+
+# frontends.spots field names -> the wire's
+_SPOT_FIELDS = {"u_px": "u", "v_px": "v", "range_m": "range", "laser_id": "laser_id"}
+
+
+def spot_errors(batch: BatchIn, rig: SpotRig) -> list[FieldError]:
+    """The session-specific rules of a batch's spots: a known laser, a pixel inside its camera's image."""
+    errors = []
+    for k, spot in enumerate(batch.spots):
+        try:
+            SpotMeasurement(spot.laser_id, spot.u, spot.v, spot.range).check(rig)
+        except SpotError as exc:
+            name = _SPOT_FIELDS.get(exc.field, exc.field)
+            reason = str(exc)[len(exc.field) + 2:] if str(exc).startswith(f"{exc.field}: ") else str(exc)
+            errors.append(FieldError(f"spots[{k}].{name}", reason))
+    return errors
 
 
 def check_batch_limits(batch: BatchIn, settings: Settings) -> None:
@@ -233,6 +275,28 @@ class BatchAccepted(BaseModel):
     scans: int = Field(description="scans accepted in this batch")
     wheels: int = Field(0, description="wheel messages accepted in this batch")
     imu: int = Field(0, description="imu messages accepted in this batch")
+    spots: int = Field(0, description="camera spots accepted in this batch")
+
+
+class SpotOut(BaseModel):
+    """A processed camera spot, triangulated and carried into the map frame at the current estimate."""
+
+    stamp: float = Field(description="s")
+    laser_id: str
+    u: float = Field(description="px")
+    v: float = Field(description="px")
+    range: float = Field(description="m")
+    point: list[float] = Field(description="(x, y, z) of the spot, map frame, m")
+    covariance: list[list[float]] = Field(description="3x3 covariance of the point from pixel and range noise, m^2")
+    wall: int | None = Field(description="index of the session's spots.walls it lies on, if any")
+    landmark: int | None = Field(description="line landmark id it lies on, if any")
+    factor: bool = Field(description="true: the spot constrains the trajectory (it has a wall)")
+
+
+class SpotsOut(BaseModel):
+    session_id: str
+    seq: int = Field(description="the batch seq the estimate reflects")
+    spots: list[SpotOut]
 
 
 class FlushResult(BaseModel):

@@ -5,10 +5,11 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, status
 
+from graph.config import SpotConfig
 from server.deps import ManagerDep, SettingsDep
 from server.errors import FlushTimeout, InvalidBatch
 from server.routes import problem_responses
-from server.schemas import BatchAccepted, BatchIn, FlushResult, SessionStatus, check_batch_limits
+from server.schemas import BatchAccepted, BatchIn, FlushResult, SessionStatus, check_batch_limits, spot_errors
 
 router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["batches"])
 
@@ -21,9 +22,14 @@ def post_batch(session_id: str, batch: BatchIn, manager: ManagerDep, settings: S
     check_batch_limits(batch, settings)
     if errors := batch.field_errors():
         raise InvalidBatch("the batch breaks a rule the schema cannot express", errors)
+    if batch.spots:
+        rig = SpotConfig(**manager.get(session_id).config.get("spots", {})).rig()
+        if errors := spot_errors(batch, rig):
+            raise InvalidBatch("a spot does not fit the session's camera and lasers (config spots)", errors)
     result = manager.append(session_id, batch)
     return BatchAccepted(batch_id=batch.batch_id, seq=result.seq, duplicate=result.duplicate,
-                         odometry=result.odometry, scans=result.scans, wheels=result.wheels, imu=result.imu)
+                         odometry=result.odometry, scans=result.scans, wheels=result.wheels, imu=result.imu,
+                         spots=len(batch.spots))
 
 
 @router.post("/flush", response_model=FlushResult, responses=problem_responses(404, 504))
