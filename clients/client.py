@@ -114,18 +114,17 @@ class CairnClient:
     # -- measurements ----------------------------------------------------------
     def post_batch(self, session_id: str, batch_id: str, odometry: Iterable[Mapping[str, Any]] = (),
                    scans: Iterable[Mapping[str, Any]] = (), wheels: Iterable[Mapping[str, Any]] = (),
-                   imu: Iterable[Mapping[str, Any]] = ()) -> dict:
+                   imu: Iterable[Mapping[str, Any]] = (), spots: Iterable[Mapping[str, Any]] = ()) -> dict:
         """Send one batch; returns the 202 acknowledgement (``seq``, ``duplicate``, counts).
 
         ``wheels`` and ``imu`` (raw encoder ticks, yaw rates) replace ``odometry`` in a session
-        that sends them. Retried on failure: the server applies a batch id once however often it arrives.
+        that sends them; ``spots`` are camera-imaged laser spots ({stamp, laser_id, u, v, range}).
+        Retried on failure: the server applies a batch id once however often it arrives.
         """
         body = {"batch_id": batch_id, "odometry": list(odometry), "scans": list(scans)}
-        wheels, imu = list(wheels), list(imu)
-        if wheels:
-            body["wheels"] = wheels
-        if imu:
-            body["imu"] = imu
+        for name, stream in (("wheels", list(wheels)), ("imu", list(imu)), ("spots", list(spots))):
+            if stream:
+                body[name] = stream
         return self._request("POST", f"/v1/sessions/{session_id}/batches", json=body).json()
 
     def flush(self, session_id: str, timeout_s: float = 60.0) -> dict:
@@ -169,6 +168,10 @@ class CairnClient:
     def map_yaml(self, session_id: str, resolution: float | None = None) -> str:
         params = {} if resolution is None else {"resolution": resolution}
         return self._request("GET", f"/v1/sessions/{session_id}/map.yaml", params=params).text
+
+    def spots(self, session_id: str) -> dict:
+        """Processed camera spots, triangulated into the map frame: ``{"seq", "spots": [...]}``."""
+        return self._request("GET", f"/v1/sessions/{session_id}/spots").json()
 
     def graph_g2o(self, session_id: str) -> str:
         return self._request("GET", f"/v1/sessions/{session_id}/graph.g2o").text
