@@ -174,6 +174,17 @@ def _bench_pso_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_spots_command(args: argparse.Namespace) -> int:
+    # Imported here: the bench code loads only for this command
+    from clients.bench_spots import bench_spots, headline, plot_spots
+
+    report = bench_spots(runs=args.runs, seed=args.seed, emit=lambda line: print(line, flush=True))
+    if args.plot:
+        print(f"plot: {plot_spots(args.plot, report)}")
+    print(json.dumps(headline(report)))
+    return 0
+
+
 def _bench_x1smsm_command(args: argparse.Namespace) -> int:
     # Imported here: the bench code loads only for this command
     from clients.bench_x1smsm import bench_x1smsm, headline
@@ -240,6 +251,16 @@ def _add_bench_commands(commands) -> None:
                    help="cases per environment and noise level (default 3)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.set_defaults(run=_bench_x1smsm_command)
+    p = benches.add_parser(
+        "spots", help="seed 001 ch. 5: the seed's EKF and UKF vs Cairn's factor graph on camera-spot measurements",
+        description="Monte-Carlo runs of the seed's 5 m x 5 m room simulation (Table 1, its Q and R, true and "
+                    "initial state): the same spots for every method; RMSE of x, y, theta over time. Prints a "
+                    "table of final and mean RMSE per method and axis and last one JSON object with them.")
+    p.add_argument("--runs", type=_positive_int, default=100, metavar="N", help="Monte-Carlo runs (default 100)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--plot", default=None, metavar="OUT.png",
+                   help="write RMSE-over-time and run-0 path figures here (needs matplotlib)")
+    p.set_defaults(run=_bench_spots_command)
 
 
 def build_parser() -> argparse.ArgumentParser:
