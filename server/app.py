@@ -3,13 +3,17 @@ from __future__ import annotations
 
 from contextlib import asynccontextmanager
 
+import anyio
 from fastapi import FastAPI
 
-from server import problems
+from server import auth, problems
 from server.limits import BodySizeLimit
 from server.manager import SessionManager
+from server.metrics import Metrics
 from server.products import MapProducts
-from server.routes import batches, health, lines, maps, sessions, spots, trajectory
+from server.request_context import RequestContext
+from server.routes import batches, health, lines, maps, metrics, sessions, spots, trajectory
+from server.routes import problem_responses
 from server.settings import Settings, get_settings
 from server.store import SqliteStore
 from server.worker import PipelineFactory, default_pipeline
@@ -27,7 +31,13 @@ def _description(settings: Settings) -> str:
         f"{settings.max_scans_per_batch} scans (`MAX_SCANS_PER_BATCH`) and "
         f"{settings.max_odometry_per_batch} odometry messages (`MAX_ODOMETRY_PER_BATCH`) per batch; "
         f"{settings.max_beams_per_scan} beams per scan (`MAX_BEAMS_PER_SCAN`); "
-        f"flush waits at most {settings.flush_timeout_s} s (`FLUSH_TIMEOUT_S`)."
+        f"flush waits at most {settings.flush_timeout_s} s (`FLUSH_TIMEOUT_S`); "
+        f"{settings.max_sessions_per_key} live sessions per API key (`MAX_SESSIONS_PER_KEY`, 422 beyond); "
+        f"{settings.max_pending_batches} unprocessed batches per session (`MAX_PENDING_BATCHES`, "
+        "429 with Retry-After beyond).\n\n"
+        + ("**Auth**: every `/v1` request needs `Authorization: Bearer <key>` (401 without or with an unknown "
+           "key); a session belongs to the key that created it, and another key's session is a 404."
+           if settings.auth_enabled else "**Auth**: open mode (no API keys configured).")
     )
 
 
@@ -39,9 +49,14 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     async def lifespan(app: FastAPI):
         if pipeline_factory is default_pipeline:
             import graph.pipeline  # noqa: F401  -- load GTSAM now, not inside the first session's first batch
-        manager = SessionManager(SqliteStore(settings.store_path), pipeline_factory)
+        manager = SessionManager(SqliteStore(settings.store_path), pipeline_factory,
+                                 max_sessions_per_key=settings.max_sessions_per_key,
+                                 max_pending_batches=settings.max_pending_batches, metrics=app.state.metrics)
         manager.start()
         app.state.manager = manager
+        # Thread pools of their own: renders (CPU) and flush waits cannot take the batch POSTs' threads
+        app.state.render_limiter = anyio.CapacityLimiter(settings.render_concurrency)
+        app.state.flush_limiter = anyio.CapacityLimiter(settings.flush_concurrency)
         try:
             yield
         finally:
@@ -56,8 +71,15 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     )
     app.state.settings = settings
     app.state.products = MapProducts()
+    app.state.metrics = Metrics()
     problems.install(app)
-    app.add_middleware(BodySizeLimit, max_body_bytes=settings.max_body_bytes)
+    # Outermost last: request id and logging, then auth (before any body is read), then the body limits
+    app.add_middleware(BodySizeLimit, max_body_bytes=settings.max_body_bytes, body_timeout_s=settings.body_timeout_s)
+    app.add_middleware(auth.ApiKeyAuth, key_hashes=settings.api_key_hashes)
+    app.add_middleware(RequestContext, metrics=app.state.metrics)
+    guarded = {"dependencies": auth.route_dependencies(settings.auth_enabled),
+               "responses": problem_responses(*((401,) if settings.auth_enabled else ()), 422)}
     for module in (sessions, batches, trajectory, maps, lines, spots, health):
-        app.include_router(module.router)
+        app.include_router(module.router, **({} if module is health else guarded))
+    app.include_router(metrics.router)
     return app

@@ -21,10 +21,11 @@ class ServiceError(CairnError):
     title: str = "Bad request"
     slug: str = "bad-request"
 
-    def __init__(self, detail: str, errors: list[FieldError] | None = None):
+    def __init__(self, detail: str, errors: list[FieldError] | None = None, headers: dict[str, str] | None = None):
         super().__init__(detail)
         self.detail = detail
         self.errors = list(errors or [])
+        self.headers = dict(headers or {})
 
 
 class UnknownSession(ServiceError):
@@ -67,3 +68,25 @@ class LimitExceeded(ServiceError):
 
 class FlushTimeout(ServiceError):
     status, title, slug = 504, "Flush timed out", "flush-timeout"
+
+
+class Unauthorized(ServiceError):
+    """No API key, or one the service does not know (RFC 6750 Bearer)."""
+
+    status, title, slug = 401, "Unauthorized", "unauthorized"
+
+    def __init__(self, detail: str, invalid_token: bool):
+        challenge = 'Bearer realm="cairn"' + (', error="invalid_token"' if invalid_token else "")
+        super().__init__(detail, headers={"WWW-Authenticate": challenge})
+
+
+class SessionLimit(ServiceError):
+    """The key already holds ``max_sessions_per_key`` live sessions; deleting one frees a place."""
+
+    status, title, slug = 422, "Too many sessions for this key", "session-limit"
+
+
+class SessionBacklogged(ServiceError):
+    """The session's worker is ``max_pending_batches`` behind: retry after a while."""
+
+    status, title, slug = 429, "Session backlogged", "session-backlogged"

@@ -5,7 +5,10 @@ import argparse
 import logging
 from pathlib import Path
 
+from server.logs import configure_logging
 from server.settings import Settings
+
+log = logging.getLogger("cairn.server")
 
 
 def serve(host: str | None = None, port: int | None = None, data_dir: str | Path | None = None,
@@ -17,8 +20,14 @@ def serve(host: str | None = None, port: int | None = None, data_dir: str | Path
 
     given = {"host": host, "port": port, "data_dir": data_dir, "log_level": log_level}
     settings = Settings(**{k: v for k, v in given.items() if v is not None})
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level)
+    configure_logging(settings.log_level, settings.log_format.value)
+    log.info("starting", extra={"host": settings.host, "port": settings.port, "data_dir": str(settings.data_dir),
+                                "auth": "api-keys" if settings.auth_enabled else "open",
+                                "api_keys": len(settings.api_key_hashes)})
+    # Our middleware logs each request (with its id): uvicorn's access log would say it twice
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
+                log_config=None, access_log=False, limit_concurrency=settings.limit_concurrency,
+                timeout_keep_alive=settings.timeout_keep_alive_s, timeout_graceful_shutdown=10)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -6,13 +6,15 @@ acknowledged measurement and, the pipeline being deterministic, the same estimat
 """
 from __future__ import annotations
 
+import hmac
 import logging
 import threading
 import uuid
 from typing import Any
 
 from graph.config import SessionConfig
-from server.errors import UnknownSession
+from server.errors import SessionBacklogged, SessionLimit, UnknownSession
+from server.metrics import Metrics
 from server.schemas import BatchIn
 from server.store import AppendResult, SessionRecord, Store
 from server.worker import PipelineFactory, SessionWorker, default_pipeline
@@ -27,13 +29,24 @@ def new_session_id() -> str:
 
 
 class SessionManager:
-    """Creates, finds and deletes sessions; routes accepted batches to their worker."""
+    """Creates, finds and deletes sessions; routes accepted batches to their worker.
 
-    def __init__(self, store: Store, pipeline_factory: PipelineFactory = default_pipeline):
+    max_sessions_per_key : live sessions one owner may hold (None: no limit)
+    max_pending_batches  : accepted but unprocessed batches one session may hold (None: no limit)
+    """
+
+    def __init__(self, store: Store, pipeline_factory: PipelineFactory = default_pipeline,
+                 max_sessions_per_key: int | None = None, max_pending_batches: int | None = None,
+                 metrics: Metrics | None = None):
         self.store = store
         self._factory = pipeline_factory
+        self._max_sessions = max_sessions_per_key
+        self._max_pending = max_pending_batches
+        self.metrics = metrics or Metrics()
         self._lock = threading.Lock()
+        self._create_lock = threading.Lock()    # count-then-insert of a session is one step
         self._workers: dict[str, SessionWorker] = {}
+        self._owners: dict[str, str | None] = {}
 
     # -- lifecycle -------------------------------------------------------------
     def start(self) -> None:
@@ -50,22 +63,41 @@ class SessionManager:
         self.store.close()
 
     # -- sessions --------------------------------------------------------------
-    def create(self, name: str | None, config: SessionConfig | None) -> SessionRecord:
+    def create(self, name: str | None, config: SessionConfig | None, owner: str | None = None) -> SessionRecord:
+        """A new session belonging to ``owner`` (a hashed API key; None in open mode)."""
         session_id = new_session_id()
         config = config or SessionConfig()
-        record = self.store.create_session(session_id, name or session_id, config.model_dump(mode="json"))
-        self._spawn(record)
+        with self._create_lock:
+            if self._max_sessions is not None:
+                with self._lock:
+                    held = sum(1 for o in self._owners.values() if o == owner)
+                if held >= self._max_sessions:
+                    raise SessionLimit(
+                        f"this key holds {held} live sessions, the most allowed (CAIRN_MAX_SESSIONS_PER_KEY); "
+                        "delete one to create another", [])
+            record = self.store.create_session(session_id, name or session_id, config.model_dump(mode="json"),
+                                               owner=owner)
+            self._spawn(record)
         return record
 
     def get(self, session_id: str) -> SessionRecord:
         return self.store.get_session(session_id)
 
-    def list(self) -> list[SessionRecord]:
-        return self.store.list_sessions()
+    def list(self, owner: str | None = None, all_owners: bool = True) -> list[SessionRecord]:
+        """Every live session, or with ``all_owners=False`` only those of ``owner``."""
+        records = self.store.list_sessions()
+        return records if all_owners else [r for r in records if r.owner == owner]
+
+    def owned_by(self, session_id: str, owner: str) -> bool:
+        """True if the live session ``session_id`` belongs to ``owner`` (compared in constant time)."""
+        with self._lock:
+            stored = self._owners.get(session_id)
+        return stored is not None and hmac.compare_digest(stored, owner)
 
     def delete(self, session_id: str) -> None:
         with self._lock:
             worker = self._workers.pop(session_id, None)
+            self._owners.pop(session_id, None)
         if worker is None:
             raise UnknownSession(session_id)
         worker.stop()
@@ -98,13 +130,32 @@ class SessionManager:
     def append(self, session_id: str, batch: BatchIn) -> AppendResult:
         """Durably append, then wake the worker. Returns only after the commit."""
         worker = self.worker(session_id)
+        pending = worker.pending_batches
+        if self._max_pending is not None and pending >= self._max_pending:
+            self.metrics.inc("batches_backlogged")
+            raise SessionBacklogged(
+                f"the session has {pending} batches waiting to be processed, the most allowed "
+                "(CAIRN_MAX_PENDING_BATCHES); retry after Retry-After seconds", [],
+                headers={"Retry-After": "1"})
         result = self.store.append_batch(session_id, batch.batch_id, batch.payload())
-        if not result.duplicate:
+        if result.duplicate:
+            self.metrics.inc("batches_duplicate")
+        else:
+            self.metrics.inc("batches_accepted")
+            self.metrics.inc("scans_accepted", result.scans)
             worker.notify_accepted(result.seq)
         return result
 
+    def pending_batches(self) -> list[int]:
+        """Accepted but unprocessed batches of each live session (the work queues' depths)."""
+        with self._lock:
+            workers = list(self._workers.values())
+        return [w.pending_batches for w in workers]
+
     def _spawn(self, record: SessionRecord) -> None:
-        worker = SessionWorker(record.id, record.config, self.store, record.batches, self._factory)
+        worker = SessionWorker(record.id, record.config, self.store, record.batches, self._factory,
+                               metrics=self.metrics)
         with self._lock:
             self._workers[record.id] = worker
+            self._owners[record.id] = record.owner
         worker.start()

@@ -72,7 +72,8 @@ async def _on_validation_error(request: Request, exc: RequestValidationError) ->
 
 
 async def _on_service_error(request: Request, exc: ServiceError) -> JSONResponse:
-    return problem_response(exc.status, exc.title, exc.detail, exc.slug, exc.errors)
+    return problem_response(exc.status, exc.title, exc.detail, exc.slug, exc.errors,
+                            headers=getattr(exc, "headers", None) or None)
 
 
 async def _on_cairn_error(request: Request, exc: CairnError) -> JSONResponse:

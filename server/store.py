@@ -20,7 +20,7 @@ from typing import Any
 
 from server.errors import BatchConflict, FieldError, OdometrySourceConflict, StaleStamp, UnknownSession
 
-SCHEMA_VERSION = 2          # 2: wheel and IMU streams
+SCHEMA_VERSION = 3          # 2: wheel and IMU streams; 3: session owner (hashed API key)
 # Payload streams, each with its own "newer than the last accepted stamp" rule
 STREAMS = ("odometry", "scans", "wheels", "imu")
 
@@ -42,6 +42,7 @@ class SessionRecord:
     imu: int = 0
     last_wheels_stamp: float | None = None
     last_imu_stamp: float | None = None
+    owner: str | None = None    # SHA-256 (hex) of the API key that created it; None in open mode
 
     @property
     def odometry_source(self) -> str | None:
@@ -89,7 +90,9 @@ class Store(ABC):
     """What the service needs from a durable measurement log. Implementations are thread-safe."""
 
     @abstractmethod
-    def create_session(self, session_id: str, name: str, config: dict[str, Any]) -> SessionRecord: ...
+    def create_session(self, session_id: str, name: str, config: dict[str, Any],
+                       owner: str | None = None) -> SessionRecord:
+        """A new session; ``owner`` is the hashed API key it belongs to (None in open mode)."""
 
     @abstractmethod
     def get_session(self, session_id: str) -> SessionRecord:
@@ -140,7 +143,8 @@ CREATE TABLE IF NOT EXISTS sessions (
     wheels              INTEGER NOT NULL DEFAULT 0,
     imu                 INTEGER NOT NULL DEFAULT 0,
     last_wheels_stamp   REAL,
-    last_imu_stamp      REAL
+    last_imu_stamp      REAL,
+    owner               TEXT
 );
 CREATE TABLE IF NOT EXISTS batches (
     session_id  TEXT NOT NULL REFERENCES sessions(id),
@@ -157,10 +161,12 @@ CREATE TABLE IF NOT EXISTS batches (
 """
 
 _SESSION_COLUMNS = ("id, name, config, created, batches, odometry, scans, "
-                    "last_odometry_stamp, last_scan_stamp, wheels, imu, last_wheels_stamp, last_imu_stamp")
+                    "last_odometry_stamp, last_scan_stamp, wheels, imu, last_wheels_stamp, last_imu_stamp, owner")
 # Columns schema 2 added; a version-1 file gets them on open
 _V2_COLUMNS = (("wheels", "INTEGER NOT NULL DEFAULT 0"), ("imu", "INTEGER NOT NULL DEFAULT 0"),
                ("last_wheels_stamp", "REAL"), ("last_imu_stamp", "REAL"))
+# Column schema 3 added: sessions of older files have no owner (open mode's sessions)
+_V3_COLUMNS = (("owner", "TEXT"),)
 
 
 class SqliteStore(Store):
@@ -181,20 +187,21 @@ class SqliteStore(Store):
         with self._lock:
             self._db.executescript(_DDL)
             present = {row[1] for row in self._db.execute("PRAGMA table_info(sessions)")}
-            for name, decl in _V2_COLUMNS:
+            for name, decl in _V2_COLUMNS + _V3_COLUMNS:
                 if name not in present:
                     self._db.execute(f"ALTER TABLE sessions ADD COLUMN {name} {decl}")
             self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     # -- sessions -------------------------------------------------------------
-    def create_session(self, session_id: str, name: str, config: dict[str, Any]) -> SessionRecord:
+    def create_session(self, session_id: str, name: str, config: dict[str, Any],
+                       owner: str | None = None) -> SessionRecord:
         created = time.time()
         with self._lock:
             self._db.execute(
-                "INSERT INTO sessions (id, name, config, created) VALUES (?, ?, ?, ?)",
-                (session_id, name, _canonical_json(config), created),
+                "INSERT INTO sessions (id, name, config, created, owner) VALUES (?, ?, ?, ?, ?)",
+                (session_id, name, _canonical_json(config), created, owner),
             )
-        return SessionRecord(id=session_id, name=name, config=config, created=created)
+        return SessionRecord(id=session_id, name=name, config=config, created=created, owner=owner)
 
     def get_session(self, session_id: str) -> SessionRecord:
         with self._lock:
@@ -329,5 +336,5 @@ def _session_from_row(row) -> SessionRecord:
     return SessionRecord(
         id=row[0], name=row[1], config=json.loads(row[2]), created=row[3], batches=row[4],
         odometry=row[5], scans=row[6], last_odometry_stamp=row[7], last_scan_stamp=row[8],
-        wheels=row[9], imu=row[10], last_wheels_stamp=row[11], last_imu_stamp=row[12],
+        wheels=row[9], imu=row[10], last_wheels_stamp=row[11], last_imu_stamp=row[12], owner=row[13],
     )

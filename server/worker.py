@@ -23,13 +23,15 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from frontends.scan import LaserScan
 from graph.config import SessionConfig
 from graph.snapshot import Snapshot
+from server.logs import session_id_var
+from server.metrics import Metrics
 from server.schemas import covariance_matrix
 from server.store import BatchRecord, Store
 
@@ -46,6 +48,21 @@ def default_pipeline(config: SessionConfig):
     from graph.pipeline import SlamPipeline
 
     return SlamPipeline(config)
+
+
+class _PipelineTotals(NamedTuple):
+    """Cumulative pipeline figures the metrics count (names are Metrics counter names)."""
+
+    optimisation_seconds: float = 0.0
+    optimiser_updates: float = 0.0
+    loop_closures_accepted: float = 0.0
+    loop_closures_rejected: float = 0.0
+
+    @classmethod
+    def of(cls, status: dict[str, Any]) -> _PipelineTotals:
+        optimiser, loops = status.get("optimiser") or {}, status.get("loop_closures") or {}
+        return cls(float(optimiser.get("total_s", 0.0)), float(optimiser.get("updates", 0)),
+                   float(loops.get("accepted", 0)), float(loops.get("rejected", 0)))
 
 
 @dataclass(frozen=True)
@@ -66,8 +83,10 @@ class SessionWorker:
     """The thread that owns one session's pipeline."""
 
     def __init__(self, session_id: str, config: dict[str, Any], store: Store, accepted_seq: int,
-                 pipeline_factory: PipelineFactory = default_pipeline):
+                 pipeline_factory: PipelineFactory = default_pipeline, metrics: Metrics | None = None):
         self.session_id = session_id
+        self._metrics = metrics or Metrics()
+        self._seen = _PipelineTotals()   # the pipeline's cumulative figures at the last publish
         self._config = config
         self._store = store
         self._factory = pipeline_factory
@@ -130,6 +149,11 @@ class SessionWorker:
 
     # -- reading (any thread) -------------------------------------------------
     @property
+    def pending_batches(self) -> int:
+        """Batches accepted but not yet processed and published: this session's queue depth."""
+        return max(self._accepted_seq - self._published.seq, 0)
+
+    @property
     def published(self) -> Published:
         """The latest publication; an atomic reference read."""
         return self._published
@@ -158,6 +182,7 @@ class SessionWorker:
 
     # -- the worker thread ---------------------------------------------------
     def _run(self) -> None:
+        session_id_var.set(self.session_id)   # this thread's log lines carry the session id
         try:
             pipeline = self._factory(SessionConfig.model_validate(self._config))
         except Exception as exc:  # a bad stored config must not take the service down
@@ -209,6 +234,8 @@ class SessionWorker:
         for batch in batches:
             self._apply(pipeline, batch)
             self._processed_seq = batch.seq
+            self._metrics.inc("batches_processed")
+            self._metrics.inc("scans_processed", len(batch.payload.get("scans", [])))
             backlog = self._accepted_seq > batch.seq
             if not backlog or time.monotonic() - self._published_at >= PUBLISH_INTERVAL_S:
                 self._publish(pipeline, batch.seq, settled=False)
@@ -217,7 +244,7 @@ class SessionWorker:
         return bool(batches)
 
     def _apply(self, pipeline, batch: BatchRecord) -> None:
-        """Hand one stored batch to the pipeline: its odometry first, then its scans.
+        """Hand one stored batch to the pipeline: its odometry first, then its scans, then its spots.
 
         Raw wheel and IMU messages are merged by stamp (IMU first on a tie, so a
         wheel step ending at that stamp is already covered by the gyro).
@@ -240,6 +267,9 @@ class SessionWorker:
             self._guard(lambda: pipeline.add_scan(LaserScan(
                 stamp=s["stamp"], angle_min=s["angle_min"], angle_increment=s["angle_increment"],
                 range_min=s["range_min"], range_max=s["range_max"], ranges=np.array(s["ranges"], float))))
+        for m in batch.payload.get("spots", []):
+            self._guard(pipeline.add_spot, m["stamp"], m["laser_id"], m["u"], m["v"], m["range"],
+                        m.get("sigma_px"), m.get("sigma_range"))
 
     def _publish(self, pipeline, seq: int, settled: bool) -> None:
         t0 = time.perf_counter()
@@ -249,6 +279,7 @@ class SessionWorker:
         if snapshot is None:
             snapshot = self._published.snapshot
         pipeline_status = self._guard(pipeline.status) or {}
+        self._count_pipeline_figures(pipeline_status)
         if settled:
             pipeline_status = {**pipeline_status, "covariance_s": round(time.perf_counter() - t0, 6)}
         published = Published(snapshot, seq, settled, self._odometry_processed, self._scans_processed,
@@ -268,7 +299,16 @@ class SessionWorker:
             self._record_error(exc)
             return None
 
+    def _count_pipeline_figures(self, pipeline_status: dict[str, Any]) -> None:
+        """Add what the pipeline did since the last publish to the process-wide metrics."""
+        now = _PipelineTotals.of(pipeline_status)
+        for name, before, after in zip(_PipelineTotals._fields, self._seen, now):
+            if after > before:
+                self._metrics.inc(name, after - before)
+        self._seen = now
+
     def _record_error(self, exc: Exception) -> None:
+        self._metrics.inc("pipeline_errors")
         with self._cond:
             self._errors += 1
             self._last_error = f"{type(exc).__name__}: {exc}"

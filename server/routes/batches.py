@@ -3,7 +3,8 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, status
+import anyio
+from fastapi import APIRouter, Query, Request, status
 
 from graph.config import SpotConfig
 from server.deps import ManagerDep, SettingsDep
@@ -33,10 +34,17 @@ def post_batch(session_id: str, batch: BatchIn, manager: ManagerDep, settings: S
 
 
 @router.post("/flush", response_model=FlushResult, responses=problem_responses(404, 504))
-def flush(session_id: str, manager: ManagerDep, settings: SettingsDep,
-          timeout_s: Annotated[float | None, Query(gt=0, description="s; default and cap: CAIRN_FLUSH_TIMEOUT_S")] = None,
-          ) -> FlushResult:
+async def flush(request: Request, session_id: str, manager: ManagerDep, settings: SettingsDep,
+                timeout_s: Annotated[float | None,
+                                     Query(gt=0, description="s; default and cap: CAIRN_FLUSH_TIMEOUT_S")] = None,
+                ) -> FlushResult:
     """Return once every batch accepted before this call is processed and its snapshot published."""
+    # The wait parks a thread: on the flush pool, so waiting clients cannot take the batch POSTs' threads
+    return await anyio.to_thread.run_sync(_flush, session_id, manager, settings, timeout_s,
+                                          limiter=request.app.state.flush_limiter)
+
+
+def _flush(session_id: str, manager, settings, timeout_s: float | None) -> FlushResult:
     worker = manager.worker(session_id)
     timeout_s = min(timeout_s or settings.flush_timeout_s, settings.flush_timeout_s)
     if not worker.flush(timeout_s):

@@ -4,7 +4,8 @@ from __future__ import annotations
 import io
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response
+import anyio
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import PlainTextResponse
 
 from graph.config import MapConfig, SessionConfig
@@ -20,8 +21,15 @@ Resolution = Annotated[float | None, Query(gt=0.005, le=2.0, description="m/cell
 Overlay = Annotated[MapOverlay | None, Query(description="draw over the grid: `lines`, the wall landmarks in red")]
 
 
-def _map(session_id: str, manager, products, resolution: float | None, fmt: MapFormat,
-         overlay: MapOverlay | None = None) -> Response:
+async def _map(request: Request, session_id: str, manager, products, resolution: float | None, fmt: MapFormat,
+               overlay: MapOverlay | None = None) -> Response:
+    # Rendering is CPU work: on the render pool, at most CAIRN_RENDER_CONCURRENCY at once
+    return await anyio.to_thread.run_sync(_render_map, session_id, manager, products, resolution, fmt, overlay,
+                                          limiter=request.app.state.render_limiter)
+
+
+def _render_map(session_id: str, manager, products, resolution: float | None, fmt: MapFormat,
+                overlay: MapOverlay | None) -> Response:
     worker = manager.worker(session_id)
     cfg: MapConfig = SessionConfig.model_validate(manager.get(session_id).config).map
     product = products.render(session_id, worker.published, cfg, resolution or cfg.resolution_m, fmt, overlay)
@@ -30,25 +38,27 @@ def _map(session_id: str, manager, products, resolution: float | None, fmt: MapF
 
 @router.api_route("/map.png", methods=["GET", "HEAD"], response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"image/png": {}}}})
-def get_map_png(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None,
-                overlay: Overlay = None):
+async def get_map_png(request: Request, session_id: str, manager: ManagerDep, products: ProductsDep,
+                      resolution: Resolution = None, overlay: Overlay = None):
     """Occupancy grid: free light, occupied dark, unknown grey; RGB with an overlay.
     Origin and resolution in X-Map-* headers."""
-    return _map(session_id, manager, products, resolution, MapFormat.png, overlay)
+    return await _map(request, session_id, manager, products, resolution, MapFormat.png, overlay)
 
 
 @router.api_route("/map.pgm", methods=["GET", "HEAD"], response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"image/x-portable-graymap": {}}}})
-def get_map_pgm(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
+async def get_map_pgm(request: Request, session_id: str, manager: ManagerDep, products: ProductsDep,
+                      resolution: Resolution = None):
     """The ROS map_server image (pair it with map.yaml)."""
-    return _map(session_id, manager, products, resolution, MapFormat.pgm)
+    return await _map(request, session_id, manager, products, resolution, MapFormat.pgm)
 
 
 @router.api_route("/map.yaml", methods=["GET", "HEAD"], response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"application/yaml": {}}}})
-def get_map_yaml(session_id: str, manager: ManagerDep, products: ProductsDep, resolution: Resolution = None):
+async def get_map_yaml(request: Request, session_id: str, manager: ManagerDep, products: ProductsDep,
+                      resolution: Resolution = None):
     """The ROS map_server metadata; ``image: map.pgm``."""
-    return _map(session_id, manager, products, resolution, MapFormat.yaml)
+    return await _map(request, session_id, manager, products, resolution, MapFormat.yaml)
 
 
 @router.get("/graph.g2o", response_class=PlainTextResponse, responses={

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
+from server.auth import CallerDep
 from server.deps import ManagerDep
 from server.manager import SessionManager
 from server.routes import problem_responses
@@ -19,14 +20,17 @@ def session_public(manager: SessionManager, record: SessionRecord) -> SessionPub
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionPublic,
              responses=problem_responses(422))
-def create_session(manager: ManagerDep, body: SessionCreate | None = None) -> SessionPublic:
+def create_session(manager: ManagerDep, caller: CallerDep, body: SessionCreate | None = None) -> SessionPublic:
+    """A new session, owned by the caller's API key (422 once the key holds CAIRN_MAX_SESSIONS_PER_KEY)."""
     body = body or SessionCreate()
-    return session_public(manager, manager.create(body.name, body.config))
+    return session_public(manager, manager.create(body.name, body.config, owner=caller))
 
 
 @router.get("", response_model=SessionList)
-def list_sessions(manager: ManagerDep) -> SessionList:
-    return SessionList(sessions=[session_public(manager, r) for r in manager.list()])
+def list_sessions(manager: ManagerDep, caller: CallerDep) -> SessionList:
+    """The caller's sessions (every session in open mode)."""
+    return SessionList(sessions=[session_public(manager, r)
+                                 for r in manager.list(owner=caller, all_owners=caller is None)])
 
 
 @router.get("/{session_id}", response_model=SessionPublic, responses=problem_responses(404))
