@@ -78,7 +78,7 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     app.add_middleware(auth.ApiKeyAuth, key_hashes=settings.api_key_hashes)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     guarded = {"dependencies": auth.route_dependencies(settings.auth_enabled),
-               "responses": problem_responses(*((401,) if settings.auth_enabled else ()), 422)}
+               "responses": problem_responses(400, *((401,) if settings.auth_enabled else ()), 422)}
     for module in (sessions, batches, trajectory, maps, lines, spots, health):
         app.include_router(module.router, **({} if module is health else guarded))
     app.include_router(metrics.router)

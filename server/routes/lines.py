@@ -5,12 +5,12 @@ from fastapi import APIRouter, Response
 
 from server.deps import ManagerDep, ProductsDep
 from server.products import GEOJSON_MEDIA_TYPE
-from server.routes import problem_responses
+from server.routes import get_and_head, problem_responses
 
 router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["products"])
 
 
-@router.api_route("/lines", methods=["GET", "HEAD"], response_class=Response, responses={
+@get_and_head(router, "/lines", response_class=Response, responses={
     **problem_responses(404), 200: {"content": {GEOJSON_MEDIA_TYPE: {}}}})
 def get_lines(session_id: str, manager: ManagerDep, products: ProductsDep) -> Response:
     """Line landmarks: a FeatureCollection of LineStrings in the map frame (m), with id, rho (m),

@@ -11,7 +11,7 @@ from fastapi.responses import PlainTextResponse
 from graph.config import MapConfig, SessionConfig
 from server.deps import ManagerDep, ProductsDep
 from server.products import MEDIA_TYPES, MapFormat, MapOverlay
-from server.routes import problem_responses
+from server.routes import get_and_head, problem_responses
 
 router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["products"])
 
@@ -36,7 +36,7 @@ def _render_map(session_id: str, manager, products, resolution: float | None, fm
     return Response(product.body, media_type=MEDIA_TYPES[fmt], headers=product.headers())
 
 
-@router.api_route("/map.png", methods=["GET", "HEAD"], response_class=Response, responses={
+@get_and_head(router, "/map.png", response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"image/png": {}}}})
 async def get_map_png(request: Request, session_id: str, manager: ManagerDep, products: ProductsDep,
                       resolution: Resolution = None, overlay: Overlay = None):
@@ -45,7 +45,7 @@ async def get_map_png(request: Request, session_id: str, manager: ManagerDep, pr
     return await _map(request, session_id, manager, products, resolution, MapFormat.png, overlay)
 
 
-@router.api_route("/map.pgm", methods=["GET", "HEAD"], response_class=Response, responses={
+@get_and_head(router, "/map.pgm", response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"image/x-portable-graymap": {}}}})
 async def get_map_pgm(request: Request, session_id: str, manager: ManagerDep, products: ProductsDep,
                       resolution: Resolution = None):
@@ -53,7 +53,7 @@ async def get_map_pgm(request: Request, session_id: str, manager: ManagerDep, pr
     return await _map(request, session_id, manager, products, resolution, MapFormat.pgm)
 
 
-@router.api_route("/map.yaml", methods=["GET", "HEAD"], response_class=Response, responses={
+@get_and_head(router, "/map.yaml", response_class=Response, responses={
     **problem_responses(404, 422), 200: {"content": {"application/yaml": {}}}})
 async def get_map_yaml(request: Request, session_id: str, manager: ManagerDep, products: ProductsDep,
                       resolution: Resolution = None):

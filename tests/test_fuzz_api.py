@@ -1,0 +1,92 @@
+"""Schemathesis against the service's own OpenAPI, served by the real server on loopback.
+
+Each operation gets requests generated from the spec — valid ones (positive) and
+ones that break it (negative) — half of them aimed at a real session holding
+real measurements, so the handlers behind the 404 are reached too. Checks: no
+5xx, every status is documented, and every reply matches its documented media
+type and schema. Budget: ``EXAMPLES`` per operation and mode (the whole module
+runs in well under a minute); ``derandomize`` keeps it deterministic.
+"""
+from __future__ import annotations
+
+import pytest
+import schemathesis
+from conftest import LiveServer
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from schemathesis.checks import not_a_server_error
+from schemathesis.generation import GenerationMode
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
+from server_helpers import sim_batches, sim_run
+
+from server.app import create_app
+from server.settings import Settings
+
+EXAMPLES = 40
+CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
+
+# Operations and modes, read from the app's own spec at collection time (no server needed for that);
+# negative data needs something to break: a body or a typed query parameter (any string is a valid session id)
+_SPEC = create_app(Settings()).openapi()["paths"]
+
+
+def _breakable(op: dict) -> bool:
+    return "requestBody" in op or any(p["in"] != "path" for p in op.get("parameters", []))
+
+
+CASES = sorted((path, method.upper(), mode) for path, item in _SPEC.items() for method, op in item.items()
+               for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE)
+               if mode is GenerationMode.POSITIVE or _breakable(op))
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = LiveServer(tmp_path_factory.mktemp("fuzz") / "cairn-data", env={"CAIRN_MAX_SESSIONS_PER_KEY": "10000"})
+    s.start()
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def schema(server):
+    return schemathesis.openapi.from_url(f"{server.url}/openapi.json")
+
+
+@pytest.fixture(scope="module")
+def real_session(server):
+    """A session holding two processed batches: maps, trajectory and graph have content."""
+    with server.client() as c:
+        sid = c.post("/v1/sessions", json={"name": "fuzz-target"}).json()["id"]
+        for batch in sim_batches(sim_run(20, seed=6), per_batch=10):
+            assert c.post(f"/v1/sessions/{sid}/batches", json=batch).status_code == 202
+        assert c.post(f"/v1/sessions/{sid}/flush").status_code == 200
+    return sid
+
+
+@pytest.mark.parametrize("path, method, mode", CASES, ids=[f"{m} {p} {g}" for p, m, g in CASES])
+def test_no_server_errors_and_replies_match_the_spec(server, schema, real_session, path, method, mode):
+    operation = schema[path][method]
+    strategies = [operation.as_strategy(generation_mode=mode)]
+    if "{session_id}" in path and method != "DELETE":
+        strategies.append(operation.as_strategy(generation_mode=mode, path_parameters={"session_id": real_session}))
+
+    @settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(case=st.one_of(strategies))
+    def fuzz(case):
+        case.call_and_validate(base_url=server.url, checks=CHECKS, timeout=30)
+
+    fuzz()
+    assert server.running, f"the server died:\n{server.log()[-3000:]}"
+
+
+def test_the_server_survived_and_its_session_is_intact(server, real_session):
+    with server.client() as c:
+        assert c.get("/healthz").status_code == 200
+        status = c.get(f"/v1/sessions/{real_session}").json()["status"]
+    # every fuzzed batch aimed at the real session was either refused or stamped after its log
+    assert status["scans_processed"] >= 20
