@@ -195,6 +195,18 @@ def _bench_x1smsm_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_load_command(args: argparse.Namespace) -> int:
+    # Imported here: the bench code loads only for this command
+    from clients.loadgen import bench_load
+
+    report = bench_load(robots=args.robots, scans=args.scans, url=args.url, per_batch=args.per_batch,
+                        speedup=args.speedup, n_beams=args.beams, map_every=args.map_every, seed=args.seed,
+                        api_key=args.api_key, server_pid=args.server_pid,
+                        emit=lambda line: print(line, flush=True))
+    print(json.dumps(report))
+    return 0 if report["errors"] == 0 else 1
+
+
 def _add_bench_commands(commands) -> None:
     """``cairn bench slam`` and ``cairn bench pso``."""
     bench = commands.add_parser("bench", help="benchmarks (slam: the shared logs; pso: line-map alignment)")
@@ -261,6 +273,29 @@ def _add_bench_commands(commands) -> None:
     p.add_argument("--plot", default=None, metavar="OUT.png",
                    help="write RMSE-over-time and run-0 path figures here (needs matplotlib)")
     p.set_defaults(run=_bench_spots_command)
+    p = benches.add_parser(
+        "load", help="simulated robots replaying concurrently against one service: latency, errors, memory",
+        description="ROBOTS threads, each with its own session and simulated run, post one batch of PER_BATCH scans "
+                    "every PER_BATCH x 0.2 s / SPEEDUP (real time at 1) and GET their map.png every MAP_EVERY "
+                    "batches, then flush. Without --url a server is started on a free loopback port with a "
+                    "throw-away data dir. Prints batch-POST and map-GET latencies (p50, p99, max), errors, "
+                    "throughput and the server's peak RSS (VmHWM), and last one JSON object with them; exits 1 "
+                    "if any request failed.")
+    p.add_argument("--robots", type=_positive_int, default=16, metavar="N", help="robots (default 16)")
+    p.add_argument("--scans", type=_positive_int, default=150, metavar="N", help="scans per robot (default 150)")
+    p.add_argument("--url", default=None, metavar="URL",
+                   help="a running service on this machine (default: start one on loopback)")
+    p.add_argument("--server-pid", type=int, default=None, metavar="PID",
+                   help="with --url: the server's pid, for the peak-memory figure")
+    p.add_argument("--api-key", default=None, help="API key, if the service requires one")
+    p.add_argument("--per-batch", type=_positive_int, default=5, metavar="N", help="scans per batch (default 5)")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="X",
+                   help="post X times faster than real time (default 1)")
+    p.add_argument("--beams", type=_positive_int, default=180, metavar="N", help="beams per scan (default 180)")
+    p.add_argument("--map-every", type=int, default=5, metavar="K",
+                   help="GET map.png after every K batches, 0 never (default 5)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed of the runs (default 0)")
+    p.set_defaults(run=_bench_load_command)
 
 
 def build_parser() -> argparse.ArgumentParser:

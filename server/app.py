@@ -51,7 +51,8 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
             import graph.pipeline  # noqa: F401  -- load GTSAM now, not inside the first session's first batch
         manager = SessionManager(SqliteStore(settings.store_path), pipeline_factory,
                                  max_sessions_per_key=settings.max_sessions_per_key,
-                                 max_pending_batches=settings.max_pending_batches, metrics=app.state.metrics)
+                                 max_pending_batches=settings.max_pending_batches, metrics=app.state.metrics,
+                                 compute_slots=settings.compute_concurrency)
         manager.start()
         app.state.manager = manager
         # Thread pools of their own: renders (CPU) and flush waits cannot take the batch POSTs' threads

@@ -17,7 +17,7 @@ from server.errors import SessionBacklogged, SessionLimit, UnknownSession
 from server.metrics import Metrics
 from server.schemas import BatchIn
 from server.store import AppendResult, SessionRecord, Store
-from server.worker import PipelineFactory, SessionWorker, default_pipeline
+from server.worker import ComputeSlots, PipelineFactory, SessionWorker, default_pipeline
 
 log = logging.getLogger(__name__)
 
@@ -33,16 +33,19 @@ class SessionManager:
 
     max_sessions_per_key : live sessions one owner may hold (None: no limit)
     max_pending_batches  : accepted but unprocessed batches one session may hold (None: no limit)
+    compute_slots        : workers applying batches at once (None: no limit)
     """
 
     def __init__(self, store: Store, pipeline_factory: PipelineFactory = default_pipeline,
                  max_sessions_per_key: int | None = None, max_pending_batches: int | None = None,
-                 metrics: Metrics | None = None):
+                 metrics: Metrics | None = None, compute_slots: int | None = None):
         self.store = store
         self._factory = pipeline_factory
         self._max_sessions = max_sessions_per_key
         self._max_pending = max_pending_batches
         self.metrics = metrics or Metrics()
+        # Workers computing at once (None: no limit); see server.worker
+        self._compute_slots = ComputeSlots(compute_slots) if compute_slots else None
         self._lock = threading.Lock()
         self._create_lock = threading.Lock()    # count-then-insert of a session is one step
         self._workers: dict[str, SessionWorker] = {}
@@ -154,7 +157,7 @@ class SessionManager:
 
     def _spawn(self, record: SessionRecord) -> None:
         worker = SessionWorker(record.id, record.config, self.store, record.batches, self._factory,
-                               metrics=self.metrics)
+                               metrics=self.metrics, compute_slots=self._compute_slots)
         with self._lock:
             self._workers[record.id] = worker
             self._owners[record.id] = record.owner

@@ -18,6 +18,8 @@ What each protects:
 - ``render_concurrency``, ``flush_concurrency``: map renders (CPU) and flush waits
   (which park a thread up to ``flush_timeout_s``) run on thread pools of their own,
   so neither can take the threads that serve batch POSTs.
+- ``compute_concurrency``: session workers computing at once; with many sessions
+  busy, more would only add threads contending for the GIL with the request path.
 """
 from __future__ import annotations
 
@@ -75,6 +77,8 @@ class Settings(BaseSettings):
     timeout_keep_alive_s: float = Field(5.0, gt=0, description="uvicorn: idle keep-alive connections closed after, s")
     render_concurrency: int = Field(2, gt=0, description="map renders at once (others wait their turn)")
     flush_concurrency: int = Field(64, gt=0, description="flush requests waiting at once (others wait their turn)")
+    compute_concurrency: int = Field(1, gt=0, description="session workers applying batches at once, whatever the "
+                                                          "number of sessions (others wait their turn)")
 
     @field_validator("api_keys")
     @classmethod

@@ -14,14 +14,23 @@ streaming small batches.
 
 Pipeline exceptions are logged, counted and shown in the status; the worker
 keeps going with the next measurement.
+
+Workers may share :class:`ComputeSlots`, held while a worker applies a batch or
+publishes: with N slots at most N workers compute at once, whatever the number
+of sessions, taking turns in arrival order one batch at a time (so a session
+replaying a long log cannot starve the others). Under the GIL more workers
+computing at once add no throughput; they only make every request thread wait
+longer for the interpreter (measured with ``cairn bench load``: see docs/operations.md).
 """
 from __future__ import annotations
 
+import contextlib
 import heapq
 import logging
 import threading
 import time
 from collections.abc import Callable
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -48,6 +57,32 @@ def default_pipeline(config: SessionConfig):
     from graph.pipeline import SlamPipeline
 
     return SlamPipeline(config)
+
+
+class ComputeSlots:
+    """A counting semaphore that serves waiters first come, first served (``with slots: ...``)."""
+
+    def __init__(self, slots: int):
+        if slots < 1:
+            raise ValueError(f"slots must be at least 1, got {slots}")
+        self._free = slots
+        self._queue: deque[object] = deque()
+        self._cond = threading.Condition()
+
+    def __enter__(self) -> ComputeSlots:
+        ticket = object()
+        with self._cond:
+            self._queue.append(ticket)
+            self._cond.wait_for(lambda: self._free > 0 and self._queue[0] is ticket)
+            self._queue.popleft()
+            self._free -= 1
+            self._cond.notify_all()   # the next in line may find a free slot too
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with self._cond:
+            self._free += 1
+            self._cond.notify_all()
 
 
 class _PipelineTotals(NamedTuple):
@@ -83,8 +118,10 @@ class SessionWorker:
     """The thread that owns one session's pipeline."""
 
     def __init__(self, session_id: str, config: dict[str, Any], store: Store, accepted_seq: int,
-                 pipeline_factory: PipelineFactory = default_pipeline, metrics: Metrics | None = None):
+                 pipeline_factory: PipelineFactory = default_pipeline, metrics: Metrics | None = None,
+                 compute_slots: ComputeSlots | None = None):
         self.session_id = session_id
+        self._slots = compute_slots or contextlib.nullcontext()
         self._metrics = metrics or Metrics()
         self._seen = _PipelineTotals()   # the pipeline's cumulative figures at the last publish
         self._config = config
@@ -201,11 +238,13 @@ class SessionWorker:
                     with self._cond:
                         self._cond.wait_for(lambda: self._stopping, timeout=1.0)
             elif action == "publish":
-                self._publish(pipeline, self._processed_seq, settled=False)
+                with self._slots:
+                    self._publish(pipeline, self._processed_seq, settled=False)
             else:
                 with self._cond:
                     self._settle_requested = False
-                self._publish(pipeline, self._processed_seq, settled=True)
+                with self._slots:
+                    self._publish(pipeline, self._processed_seq, settled=True)
             idle_since = time.monotonic()
 
     def _next_action(self, idle_since: float) -> str:
@@ -232,13 +271,14 @@ class SessionWorker:
         """Apply the next few stored batches, publishing unless a backlog makes that wasteful."""
         batches = self._store.batches_after(self.session_id, self._processed_seq, FETCH_BATCHES)
         for batch in batches:
-            self._apply(pipeline, batch)
-            self._processed_seq = batch.seq
+            with self._slots:   # one batch at a time, so sessions sharing the slots take turns
+                self._apply(pipeline, batch)
+                self._processed_seq = batch.seq
+                backlog = self._accepted_seq > batch.seq
+                if not backlog or time.monotonic() - self._published_at >= PUBLISH_INTERVAL_S:
+                    self._publish(pipeline, batch.seq, settled=False)
             self._metrics.inc("batches_processed")
             self._metrics.inc("scans_processed", len(batch.payload.get("scans", [])))
-            backlog = self._accepted_seq > batch.seq
-            if not backlog or time.monotonic() - self._published_at >= PUBLISH_INTERVAL_S:
-                self._publish(pipeline, batch.seq, settled=False)
             if self._stopping:
                 break
         return bool(batches)
