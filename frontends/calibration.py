@@ -13,6 +13,16 @@ forgetting tracks
 and the corrected odometry is what gets fused with scan matching -- so in
 a corridor, where scan matching says nothing along the walls, the distance
 travelled comes from calibrated wheels.
+
+The fit regresses the *odometry* on the *match* (odometry = f(match) + noise)
+and inverts it, not the other way round: the random error of a keyframe's
+odometry is several per cent of the motion, a well-conditioned match's a
+fraction of that, and least squares is only unbiased when the regressor is
+the precise one. Regressing match on odometry attenuates the slope by
+1 / (1 + var(odometry noise) / d^2) -- a 1-2 % short map at high odometry
+noise, every corridor shrunk by the calibration meant to fix it. The odometry
+distance enters as its projection on the matched direction, so the sideways
+noise does not lengthen it either.
 """
 from __future__ import annotations
 
@@ -38,21 +48,25 @@ class OdometryCalibrator:
     def __init__(self, limits: CalibrationLimits = CalibrationLimits()):
         self.limits = limits
         lam = 1e-3
-        self._t = np.array([lam, lam])          # sum w d_odom^2, sum w d_odom d_true (scale prior: 1)
-        self._r_A = lam * np.eye(2)              # normal equations of [dθ_odom, |d|] -> dθ_true
+        # Regularised normal equations, prior: no bias
+        self._t = np.array([lam, lam])          # sum d_match^2, sum d_match d_odom   (d_odom = k d_match)
+        self._r_A = lam * np.eye(2)              # of [dθ_match, |d_match|] -> dθ_odom  (dθ_odom = α dθ + β |d|)
         self._r_b = np.array([lam, 0.0])
         self.samples = 0
 
     @property
     def scale(self) -> float:
-        return float(np.clip(self._t[1] / self._t[0], *self.limits.scale_range))
+        """s in d_true = s d_odom: the inverse of the fitted odometry metres per metre k."""
+        return float(np.clip(self._t[0] / self._t[1], *self.limits.scale_range))
 
     @property
     def turn(self) -> tuple[float, float]:
-        a, b = np.linalg.solve(self._r_A, self._r_b)
+        """(a, b) in dθ_true = a dθ_odom + b |d_odom|, from the fitted dθ_odom = α dθ + β |d|."""
+        alpha, beta = np.linalg.solve(self._r_A, self._r_b)
         lo, hi = self.limits.scale_range
         m = self.limits.max_drift_rad_per_m
-        return float(np.clip(a, lo, hi)), float(np.clip(b, -m, m))
+        a = float(np.clip(1.0 / alpha if alpha > 0 else 1.0, lo, hi))
+        return a, float(np.clip(-beta * self.scale * a, -m, m))
 
     @property
     def active(self) -> bool:
@@ -64,12 +78,13 @@ class OdometryCalibrator:
         if ev[0] <= self.limits.min_conditioning * ev[-1]:
             return False                         # a corridor: the match does not see the distance
         f = self.limits.forgetting
-        d_o = float(np.hypot(delta_odom[0], delta_odom[1]))
         d_m = float(np.hypot(delta_match[0], delta_match[1]))
-        self._t = f * self._t + np.array([d_o * d_o, d_o * d_m])
-        x = np.array([float(delta_odom[2]), d_o])
+        # odometry distance along the matched direction (unbiased by sideways noise)
+        d_o = float(delta_odom[0] * delta_match[0] + delta_odom[1] * delta_match[1]) / d_m if d_m > 0 else 0.0
+        self._t = f * self._t + np.array([d_m * d_m, d_m * d_o])
+        x = np.array([float(delta_match[2]), d_m])
         self._r_A = f * self._r_A + np.outer(x, x)
-        self._r_b = f * self._r_b + x * float(delta_match[2])
+        self._r_b = f * self._r_b + x * float(delta_odom[2])
         self.samples += 1
         return True
 

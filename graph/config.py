@@ -85,7 +85,7 @@ class ScanMatching(_Strict):
         21.1, gt=0, description="a match whose increment is further from the odometry than this Mahalanobis "
                                 "distance (odometry covariance, 3 dof, ~99.99 %) is refined near the guess or refused")
     min_support: float = Field(
-        0.0, ge=0, description="pairs needed along a direction before its information counts in full "
+        10.0, ge=0, description="pairs needed along a direction before its information counts in full "
                                 "(fewer: a corridor's few door frames; 0 = off)")
     covariance_inflation: float = Field(
         25.0, ge=1,

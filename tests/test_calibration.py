@@ -181,3 +181,22 @@ def test_forgetting_tracks_a_bias_that_changes():
     # Without forgetting the old bias still pulls the estimate halfway back
     assert abs(frozen.scale - s2) > 4 * abs(tracking.scale - s2)
     assert abs(frozen.turn[0] - a2) > 4 * abs(a_est - a2)
+
+
+def test_large_odometry_noise_does_not_shrink_the_scale():
+    """Keyframe odometry off by ~10 % per axis (high-noise wheels, long keyframes): the fitted scale
+    stays unbiased. Regressing the match on the noisy odometry would come out 1-2 % short."""
+    rng = np.random.default_rng(3)
+    n = 3000
+    true, _, matched = increment_pairs(rng, n)
+    dist = np.hypot(true[:, 0], true[:, 1])
+    odom = true.copy()
+    odom[:, :2] *= 1.0 + SCALE_TRANS
+    odom[:, :2] += rng.normal(0.0, 1.0, (n, 2)) * 0.10 * dist[:, None]     # independent x and y noise
+    odom[:, 2] = true[:, 2] * (1.0 + SCALE_ROT) + DRIFT_RAD_PER_M * dist + 0.02 * rng.standard_normal(n)
+    cal = OdometryCalibrator(CalibrationLimits(forgetting=1.0))
+    learn(cal, odom, matched)
+    s, a, b = expected_calibration(SCALE_TRANS, SCALE_ROT, DRIFT_RAD_PER_M)
+    assert cal.scale == pytest.approx(s, abs=0.003), f"scale {cal.scale:.4f}, expected {s:.4f}"
+    a_est, b_est = cal.turn
+    assert a_est == pytest.approx(a, abs=0.01) and b_est == pytest.approx(b, abs=0.003)
