@@ -7,6 +7,7 @@ import anyio
 from fastapi import FastAPI
 
 from server import auth, problems
+from server.bodies import document_bodies
 from server.limits import BodySizeLimit
 from server.manager import SessionManager
 from server.metrics import Metrics
@@ -83,4 +84,5 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     for module in (sessions, batches, trajectory, maps, lines, spots, health):
         app.include_router(module.router, **({} if module is health else guarded))
     app.include_router(metrics.router)
+    document_bodies(app, *batches.OPENAPI_BODIES)
     return app

@@ -5,7 +5,10 @@ The limits are part of the API contract (a request over one is refused with a
 What each protects:
 
 - ``max_body_bytes``, ``body_timeout_s``: a huge or slow upload is refused (413 / 408)
-  before it is parsed; the body is buffered only up to the limit.
+  before it is parsed; the body is buffered only up to the limit. Parsing runs on a
+  worker thread, but JSON decoding and the store's canonical encoding hold the GIL
+  (about 40 ms per MiB on the development machine), so the limit also bounds how
+  long one big batch can delay everyone else's requests.
 - ``max_scans_per_batch``, ``max_beams_per_scan``, ``max_odometry_per_batch``: one
   batch's validation and processing cost.
 - ``max_sessions_per_key``: memory and threads (each session holds a pipeline and a
@@ -63,7 +66,7 @@ class Settings(BaseSettings):
                     "<key>`; empty: open mode (no authentication, for local use)")
 
     # -- limits (documented API contract) -----------------------------------
-    max_body_bytes: int = Field(16 * MiB, gt=0, description="largest request body, bytes (413 beyond)")
+    max_body_bytes: int = Field(4 * MiB, gt=0, description="largest request body, bytes (413 beyond)")
     body_timeout_s: float = Field(60.0, gt=0, description="longest time to receive a request body, s (408 beyond)")
     max_scans_per_batch: int = Field(2000, gt=0, description="scans in one batch")
     max_beams_per_scan: int = Field(8192, gt=1, description="ranges in one scan")

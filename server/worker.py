@@ -17,8 +17,9 @@ keeps going with the next measurement.
 
 Workers may share :class:`ComputeSlots`, held while a worker applies a batch or
 publishes: with N slots at most N workers compute at once, whatever the number
-of sessions, taking turns in arrival order one batch at a time (so a session
-replaying a long log cannot starve the others). Under the GIL more workers
+of sessions, taking turns in arrival order one scan (or ``TURN_MESSAGES``
+odometry messages, or one publish) at a time, so a session replaying a long log
+or fed huge batches cannot starve the others. Under the GIL more workers
 computing at once add no throughput; they only make every request thread wait
 longer for the interpreter (measured with ``cairn bench load``: see docs/operations.md).
 """
@@ -50,6 +51,7 @@ PipelineFactory = Callable[[SessionConfig], Any]
 FETCH_BATCHES = 16         # batches read from the store per round trip
 PUBLISH_INTERVAL_S = 0.2   # while catching up, publish at most this often
 SETTLE_AFTER_S = 0.5       # idle this long before computing covariances (a flush does not wait)
+TURN_MESSAGES = 500        # odometry / wheel / IMU messages applied in one turn of the compute slots
 
 
 def default_pipeline(config: SessionConfig):
@@ -57,6 +59,12 @@ def default_pipeline(config: SessionConfig):
     from graph.pipeline import SlamPipeline
 
     return SlamPipeline(config)
+
+
+def _turns(items: list, size: int):
+    """``items`` in consecutive chunks of at most ``size``."""
+    for start in range(0, len(items), size):
+        yield items[start:start + size]
 
 
 class ComputeSlots:
@@ -271,11 +279,11 @@ class SessionWorker:
         """Apply the next few stored batches, publishing unless a backlog makes that wasteful."""
         batches = self._store.batches_after(self.session_id, self._processed_seq, FETCH_BATCHES)
         for batch in batches:
-            with self._slots:   # one batch at a time, so sessions sharing the slots take turns
-                self._apply(pipeline, batch)
-                self._processed_seq = batch.seq
-                backlog = self._accepted_seq > batch.seq
-                if not backlog or time.monotonic() - self._published_at >= PUBLISH_INTERVAL_S:
+            self._apply(pipeline, batch)
+            self._processed_seq = batch.seq
+            backlog = self._accepted_seq > batch.seq
+            if not backlog or time.monotonic() - self._published_at >= PUBLISH_INTERVAL_S:
+                with self._slots:
                     self._publish(pipeline, batch.seq, settled=False)
             self._metrics.inc("batches_processed")
             self._metrics.inc("scans_processed", len(batch.payload.get("scans", [])))
@@ -289,27 +297,35 @@ class SessionWorker:
         Raw wheel and IMU messages are merged by stamp (IMU first on a tie, so a
         wheel step ending at that stamp is already covered by the gyro).
         """
-        for odo in batch.payload.get("odometry", []):
-            self._odometry_processed += 1
-            cov = covariance_matrix(odo["covariance"]) if odo.get("covariance") is not None else None
-            self._guard(pipeline.add_odometry, odo["stamp"], np.array([odo["x"], odo["y"], odo["theta"]]), cov)
+        for chunk in _turns(batch.payload.get("odometry", []), TURN_MESSAGES):
+            with self._slots:
+                for odo in chunk:
+                    self._odometry_processed += 1
+                    cov = covariance_matrix(odo["covariance"]) if odo.get("covariance") is not None else None
+                    self._guard(pipeline.add_odometry, odo["stamp"], np.array([odo["x"], odo["y"], odo["theta"]]),
+                                cov)
         imu = ((m["stamp"], 0, m) for m in batch.payload.get("imu", []))
         wheels = ((m["stamp"], 1, m) for m in batch.payload.get("wheels", []))
-        for _, kind, m in heapq.merge(imu, wheels, key=lambda item: item[:2]):
-            if kind == 0:
-                self._imu_processed += 1
-                self._guard(pipeline.add_imu, m["stamp"], m["yaw_rate"])
-            else:
-                self._wheels_processed += 1
-                self._guard(pipeline.add_wheel_ticks, m["stamp"], m["left_ticks"], m["right_ticks"])
+        for chunk in _turns(list(heapq.merge(imu, wheels, key=lambda item: item[:2])), TURN_MESSAGES):
+            with self._slots:
+                for _, kind, m in chunk:
+                    if kind == 0:
+                        self._imu_processed += 1
+                        self._guard(pipeline.add_imu, m["stamp"], m["yaw_rate"])
+                    else:
+                        self._wheels_processed += 1
+                        self._guard(pipeline.add_wheel_ticks, m["stamp"], m["left_ticks"], m["right_ticks"])
         for s in batch.payload.get("scans", []):
             self._scans_processed += 1
-            self._guard(lambda: pipeline.add_scan(LaserScan(
-                stamp=s["stamp"], angle_min=s["angle_min"], angle_increment=s["angle_increment"],
-                range_min=s["range_min"], range_max=s["range_max"], ranges=np.array(s["ranges"], float))))
-        for m in batch.payload.get("spots", []):
-            self._guard(pipeline.add_spot, m["stamp"], m["laser_id"], m["u"], m["v"], m["range"],
-                        m.get("sigma_px"), m.get("sigma_range"))
+            with self._slots:   # one scan per turn
+                self._guard(lambda: pipeline.add_scan(LaserScan(
+                    stamp=s["stamp"], angle_min=s["angle_min"], angle_increment=s["angle_increment"],
+                    range_min=s["range_min"], range_max=s["range_max"], ranges=np.array(s["ranges"], float))))
+        for chunk in _turns(batch.payload.get("spots", []), TURN_MESSAGES):
+            with self._slots:
+                for m in chunk:
+                    self._guard(pipeline.add_spot, m["stamp"], m["laser_id"], m["u"], m["v"], m["range"],
+                                m.get("sigma_px"), m.get("sigma_range"))
 
     def _publish(self, pipeline, seq: int, settled: bool) -> None:
         t0 = time.perf_counter()

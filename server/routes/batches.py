@@ -7,6 +7,7 @@ import anyio
 from fastapi import APIRouter, Query, Request, status
 
 from graph.config import SpotConfig
+from server.bodies import json_body, parse_body
 from server.deps import ManagerDep, SettingsDep
 from server.errors import FlushTimeout, InvalidBatch
 from server.routes import problem_responses
@@ -15,11 +16,23 @@ from server.schemas import BatchAccepted, BatchIn, FlushResult, SessionStatus, c
 router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["batches"])
 
 
+# Models whose schemas the app adds to OpenAPI (the batch body is parsed by hand, see below)
+OPENAPI_BODIES = (BatchIn,)
+
+
 @router.post("/batches", status_code=status.HTTP_202_ACCEPTED, response_model=BatchAccepted,
-             responses=problem_responses(404, 409, 413, 422))
-def post_batch(session_id: str, batch: BatchIn, manager: ManagerDep, settings: SettingsDep) -> BatchAccepted:
-    """Append a batch; the reply is sent only after it is durably stored. Processing is asynchronous."""
+             responses=problem_responses(404, 409, 413, 422, 429), openapi_extra=json_body(BatchIn))
+async def post_batch(request: Request, session_id: str, manager: ManagerDep, settings: SettingsDep) -> BatchAccepted:
+    """Append a batch (body: BatchIn); the reply is sent only after it is durably stored. Processing is
+    asynchronous. 429 with Retry-After while the session's worker is CAIRN_MAX_PENDING_BATCHES behind."""
+    # Parsing a big body is CPU: on a worker thread, so the event loop keeps serving everyone else
+    body = await request.body()
+    return await anyio.to_thread.run_sync(_accept_batch, session_id, body, manager, settings)
+
+
+def _accept_batch(session_id: str, body: bytes, manager, settings) -> BatchAccepted:
     manager.worker(session_id)  # 404 before any other complaint
+    batch = parse_body(BatchIn, body)
     check_batch_limits(batch, settings)
     if errors := batch.field_errors():
         raise InvalidBatch("the batch breaks a rule the schema cannot express", errors)
