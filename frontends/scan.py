@@ -62,9 +62,14 @@ def voxel_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """Indices, increasing, of the first point met in each occupied voxel."""
     if points.shape[0] == 0 or voxel_m <= 0:
         return np.arange(points.shape[0])
-    cells = np.floor(points / voxel_m).astype(np.int64)
-    cells -= cells.min(axis=0)
-    keys = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
+    with np.errstate(over="ignore", invalid="ignore"):
+        cells = np.floor(points / voxel_m)               # the grid is anchored at the origin
+        cells -= cells.min(axis=0)
+        extent = cells.max(axis=0) + 1.0
+    if not np.all(np.isfinite(extent)) or extent[0] * extent[1] >= 2.0 ** 62:
+        return np.arange(points.shape[0])    # voxels finer than the points can be told apart: keep all
+    cells = cells.astype(np.int64)
+    keys = cells[:, 0] * int(extent[1]) + cells[:, 1]
     _, first = np.unique(keys, return_index=True)
     return np.sort(first)
 

@@ -106,14 +106,12 @@ def test_voxel_downsample_and_normals(scan, voxel_m):
     assert np.all(np.isfinite(normals))
 
 
-@pytest.mark.xfail(reason="frontends.scan.voxel_indices: a denormal voxel size (session config "
-                          "scan_matching.voxel_m only needs > 0) overflows points / voxel_m to inf, and the int64 "
-                          "cast gives meaningless cells (RuntimeWarning); reported, not fixed here (frontends/)",
-                   raises=RuntimeWarning, strict=True)
 def test_voxel_downsample_with_a_denormal_voxel():
+    """Voxels finer than floating point can resolve: every point is its own voxel, quietly."""
+    points = np.array([[1.0, 0.0], [2.0, 1.0]])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        voxel_downsample(np.array([[1.0, 0.0], [2.0, 1.0]]), 1e-320)
+        np.testing.assert_array_equal(voxel_downsample(points, 1e-320), points)
 
 
 # -- odometry -----------------------------------------------------------------
