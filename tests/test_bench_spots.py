@@ -43,14 +43,13 @@ def test_every_method_converges_from_the_seeds_initial_error():
     assert Q[3, 3] == 1e-4
 
 
-def test_small_run_orders_graph_ukf_ekf_on_final_rmse():
-    """Graph ≤ UKF ≤ EKF on final RMSE in x, y and θ, 4 runs of the default 150 steps, seed 0.
+def test_small_run_orders_graph_ukf_ekf_on_mean_rmse():
+    """Graph ≤ UKF ≤ EKF on the RMSE over time (mean) in x, y and θ, 4 runs of 150 steps.
 
-    A regression check of the benchmark, not evidence: at 4 runs the final-step RMSE is set by a
-    few runs' heading excursions, and the ordering holds for seed 0 but not for seeds 1-3. The
-    evidence is ``cairn bench spots --runs 100``.
+    At 4 runs the mean ordering holds for every seed tried (0-3); the final-step ordering does
+    not (a few runs' heading excursions decide it), so that one is left to ``--runs 100``.
     """
-    report = bench_spots(runs=4, seed=0)
+    report = bench_spots(runs=4, seed=1)
     s = report["summary"]
     for axis in ("x_m", "y_m", "theta_deg"):
-        assert s["graph"]["final"][axis] <= s["ukf"]["final"][axis] <= s["ekf"]["final"][axis], axis
+        assert s["graph"]["mean"][axis] <= s["ukf"]["mean"][axis] <= s["ekf"]["mean"][axis], axis
