@@ -5,7 +5,9 @@ ones that break it (negative) — half of them aimed at a real session holding
 real measurements, so the handlers behind the 404 are reached too. Checks: no
 5xx, every status is documented, and every reply matches its documented media
 type and schema. Budget: ``EXAMPLES`` per operation and mode (the whole module
-runs in well under a minute); ``derandomize`` keeps it deterministic.
+runs in well under a minute); ``derandomize`` keeps it deterministic. A second, lighter pass
+runs against a server with API keys on (its spec documents 401 and the Bearer scheme), with the
+key and without it (then everything but /healthz and /metrics must be a 401).
 """
 from __future__ import annotations
 
@@ -90,3 +92,42 @@ def test_the_server_survived_and_its_session_is_intact(server, real_session):
         status = c.get(f"/v1/sessions/{real_session}").json()["status"]
     # every fuzzed batch aimed at the real session was either refused or stamped after its log
     assert status["scans_processed"] >= 20
+
+
+KEY = "fuzz-key-0123456789abcdef"
+
+
+@pytest.fixture(scope="module")
+def keyed_server(tmp_path_factory):
+    s = LiveServer(tmp_path_factory.mktemp("fuzz-keys") / "cairn-data",
+                   env={"CAIRN_API_KEYS": KEY, "CAIRN_MAX_SESSIONS_PER_KEY": "10000"})
+    s.start()
+    yield s
+    s.stop()
+
+
+@pytest.mark.parametrize("with_key", [True, False], ids=["with-key", "without-key"])
+def test_with_api_keys_on_too(keyed_server, with_key):
+    """The keyed service's own spec (401 documented, Bearer scheme): valid requests with and without the key."""
+    schema = schemathesis.openapi.from_url(f"{keyed_server.url}/openapi.json")
+    headers = {"Authorization": f"Bearer {KEY}"} if with_key else {}
+    statuses = []
+    for path, method, mode in CASES:
+        if mode is not GenerationMode.POSITIVE:
+            continue
+        operation = schema[path][method]
+
+        @settings(max_examples=6, deadline=None, derandomize=True, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(case=operation.as_strategy())
+        def fuzz(case):
+            response = case.call(base_url=keyed_server.url, headers=headers, timeout=30)
+            case.validate_response(response, checks=CHECKS, headers=headers)
+            statuses.append(response.status_code)
+            if not with_key and path not in ("/healthz", "/metrics"):
+                assert response.status_code == 401, (method, path, response.status_code)
+
+        fuzz()
+    assert keyed_server.running, keyed_server.log()[-3000:]
+    if with_key:   # the key let requests through: sessions were created, some read
+        assert 201 in statuses and statuses.count(401) == 0
