@@ -93,7 +93,7 @@ def test_a_session_belongs_to_the_key_that_created_it(server, a_session):
 OTHER_KEYS_REQUESTS = [
     ("GET", ""), ("DELETE", ""), ("GET", "/trajectory"), ("GET", "/trajectory?format=tum"),
     ("GET", "/map.png"), ("HEAD", "/map.png"), ("GET", "/map.yaml"), ("GET", "/graph.g2o"), ("GET", "/lines"),
-    ("POST", "/flush?timeout_s=1"), ("POST", "/batches"),
+    ("GET", "/spots"), ("POST", "/flush?timeout_s=1"), ("POST", "/batches"),
 ]
 
 
