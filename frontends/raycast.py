@@ -79,6 +79,7 @@ class SegmentMap:
             raise FrontendError(f"segments must be (s, 2, 2) or (s, 4), got shape {np.shape(segments)}")
         self.segments = seg
         self._edge = np.ascontiguousarray(seg[:, 1] - seg[:, 0])
+        self._start_cross_edge = seg[:, 0, 0] * self._edge[:, 1] - seg[:, 0, 1] * self._edge[:, 0]   # a × e
         # End points shared by segments (a polyline's vertices) are seen under one angle: keep each once
         self._points, inverse = np.unique(seg.reshape(-1, 2), axis=0, return_inverse=True)
         inverse = inverse.reshape(-1, 2)
@@ -96,7 +97,7 @@ class SegmentMap:
         local = _mod_2pi(angles_rad)
         order = np.arange(n) if uniform else np.argsort(local, kind="stable")   # beams in angle order
         lookup = (uniform, float(angles_rad[0]), step, np.concatenate([order, order, order]),
-                  np.concatenate([local[order], local[order] + TWO_PI]))
+                  np.concatenate([local[order], local[order] + TWO_PI]), np.cos(angles_rad), np.sin(angles_rad))
         self._angle_cache = (angles_rad.copy(), lookup)
         return lookup
 
@@ -105,7 +106,7 @@ class SegmentMap:
         p, single = _poses_array(poses)
         angles = np.asarray(angles_rad, dtype=float).reshape(-1)
         k, n = p.shape[0], angles.size
-        uniform, a0, step, order3, doubled = self._beam_lookup(angles)
+        uniform, a0, step, order3, doubled, cos_a, sin_a = self._beam_lookup(angles)
         # Angular span of every segment seen from every pose, relative to the first beam
         rel = self._points[None] - p[:, None, :2]                                  # (k, P, 2)
         bearing = np.arctan2(rel[..., 1], rel[..., 0])
@@ -131,12 +132,16 @@ class SegmentMap:
         s = self._edge.shape[0]
         pose_of = pair // s
         flat_beam = pose_of * n + order3[j0[pair] + offset]
-        # Solve p + t d = a + u e: t = (w × e) / (d × e), w = a - p; the span test already put u in [0, 1]
-        w = rel[:, self._start_idx]
-        w_cross_e = (w[..., 0] * self._edge[None, :, 1] - w[..., 1] * self._edge[None, :, 0]).ravel()
-        phi = (p[:, 2:3] + angles[None]).ravel()
+        # Solve p + t d = a + u e: t = (w × e) / (d × e), w = a - p, so w × e = a × e - p × e;
+        # the span test already put u in [0, 1]
+        e = self._edge
+        w_cross_e = (self._start_cross_edge[None] - (p[:, 0:1] * e[None, :, 1] - p[:, 1:2] * e[None, :, 0])).ravel()
+        # Beam directions d = R(θ) (cos a, sin a), without trigonometry per beam
+        c, sn = np.cos(p[:, 2:3]), np.sin(p[:, 2:3])
+        dx = (c * cos_a[None] - sn * sin_a[None]).ravel()
+        dy = (sn * cos_a[None] + c * sin_a[None]).ravel()
         seg_of = pair - pose_of * s
-        denom = np.cos(phi)[flat_beam] * self._edge[seg_of, 1] - np.sin(phi)[flat_beam] * self._edge[seg_of, 0]
+        denom = dx[flat_beam] * e[seg_of, 1] - dy[flat_beam] * e[seg_of, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             t = w_cross_e[pair] / denom
         ok = (np.abs(denom) > 1e-12) & (t > 1e-9)

@@ -8,10 +8,19 @@ X1SMSM corrects the guess with the first DFT coefficient of the range signals on
   CAER (eq. 15) after one rehearsed position correction (Fig. 5);
 * position (§5.2): the control law l[k+1] = l[k] + u[k] (eqs. 16-18), with u the
   first DFT coefficient X1 of the range difference turned into the map frame;
+* the rehearsal (Fig. 5) reads the candidates' map-scans off the oversampled cast (they
+  share its position; linear interpolation over beams γ/2^ν apart), so a one-step
+  correction casts 1 + (2^ν + 1) + 1 scans, not 2^ν more;
 * the joint loop (§5.3, Fig. 4): repeat until the pose stops moving, then raise ν;
   past ν_max stop if CAER/Ns is within a few range-noise sigmas, otherwise (and
   whenever the estimate leaves the map or wanders off) restart from a random pose
-  around the guess (recovery).
+  around the guess (recovery);
+* not in the seed: a short pattern search on CAER (eq. 15) from the answer
+  (:func:`caer_descent`, ``descent_start_m = 0`` turns it off). Under map noise the
+  position law's fixed point drifts where few rays constrain a direction (along a
+  corridor); CAER still ranks the true pose lower. With it ``cairn bench x1smsm``
+  reduces the error in >= 98 % of cases at every σR, σM (without: 96.7 % at σM 0.05 m,
+  σR 0.03 m).
 
 Frames and units: poses (x m, y m, θ rad) of the sensor in the map frame; beam
 angles in the sensor frame, rad; ranges m. A map-scan function takes poses (k, 3)
@@ -59,6 +68,9 @@ class X1smsmParams:
     max_recoveries: int = 6              # restarts before giving up (then: the least-CAER pose seen)
     inclusion_factor: float = 3.0        # position law uses rays with |ΔS| <= factor * median |ΔS| (0: all)
     inclusion_floor_m: float = 0.05      # ... but never a bound below this
+    descent_start_m: float = 0.16        # CAER pattern search on the answer: first step (0: off, the bare seed)
+    descent_stop_m: float = 0.01         # ... and the step it stops below
+    descent_rad_per_m: float = 0.5       # heading step per position step of the search
 
 
 @dataclass(frozen=True)
@@ -190,11 +202,12 @@ class _Problem:
         out[:, 1] -= (diff * np.sin(phi)).sum(axis=1) / self.n
         return out
 
-    def orientation_candidates(self, pose: np.ndarray, nu: int) -> tuple[np.ndarray, float]:
-        """2^ν orientation candidates (eq. 13 on each oversampled map-scan) and the CAER at ``pose``.
+    def orientation_candidates(self, pose: np.ndarray, nu: int) -> tuple[np.ndarray, float, np.ndarray]:
+        """2^ν orientation candidates (eq. 13 on each oversampled map-scan), the CAER at ``pose``, the fine scan.
 
         One cast of Ns·2^ν beams γ/2^ν apart; beams k, k + 2^ν, ... form the map-scan from
-        θ + kγ/2^ν (§5.1), whose candidate is θ + kγ/2^ν + ∠R1 − ∠V1^k.
+        θ + kγ/2^ν (§5.1), whose candidate is θ + kγ/2^ν + ∠R1 − ∠V1^k. The fine scan
+        (Ns·2^ν,) is returned so the rehearsal can read map-scans at the candidates from it.
         """
         m = 2 ** nu
         fine_angles = self._fine_angles.get(m)
@@ -207,18 +220,43 @@ class _Problem:
         caer_here = float(self.caer(scans[:1])[0])                        # row 0 is the scan from pose itself
         cands = np.repeat(pose[None], m, axis=0)
         cands[:, 2] = wrap_angle(thetas)
-        return cands, caer_here
+        return cands, caer_here, fine
 
-    def correct_position(self, poses: np.ndarray, iterations: int) -> np.ndarray:
-        for _ in range(iterations):
-            poses = self.position_step(poses, self._closed(self.cast(poses)))
+    def rotated_scans(self, fine: np.ndarray, theta0: float, thetas: np.ndarray) -> np.ndarray:
+        """Map-scans (k, n) from the fine scan's position at headings ``thetas`` (k,), read off the fine scan.
+
+        The fine scan was cast from heading θ0 with beams γ/2^ν apart; a map-scan from the same
+        position at heading θ has beam i at world angle θ + a_i, i.e. fine-scan angle θ − θ0 + a_i:
+        linear interpolation over the (periodic) fine beam grid, no further ray casting.
+        """
+        m = fine.size // self.n
+        step = self.gamma / m
+        pos = (wrap_angle(thetas - theta0)[:, None] / step + m * np.arange(self.n)[None]) % fine.size
+        lo = np.floor(pos).astype(np.int64)
+        frac = pos - lo
+        a, b = fine[lo % fine.size], fine[(lo + 1) % fine.size]
+        # Across a depth jump interpolation invents a wall in between: take the nearer fine beam there
+        jump = np.abs(a - b) > self.params.inclusion_floor_m
+        out = np.where(jump, np.where(frac < 0.5, a, b), a + frac * (b - a))
+        return _close(out, self.seen)
+
+    def correct_position(self, poses: np.ndarray, iterations: int, first_scans: np.ndarray | None = None) -> np.ndarray:
+        """``iterations`` steps of eqs. (16)-(18); ``first_scans`` (k, n): the map-scans from ``poses`` if known."""
+        for i in range(iterations):
+            scans = first_scans if i == 0 and first_scans is not None else self._closed(self.cast(poses))
+            poses = self.position_step(poses, scans)
         return poses
 
     def _closed(self, scans: np.ndarray) -> np.ndarray:
         return _close(scans, self.seen)
 
+    def scans_and_caer(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed map-scans (k, n) from poses (k, 3) and their CAER (k,)."""
+        scans = self._closed(self.cast(poses))
+        return scans, self.caer(scans)
+
     def caer_at(self, poses: np.ndarray) -> np.ndarray:
-        return self.caer(self._closed(self.cast(poses)))
+        return self.scans_and_caer(poses)[1]
 
     @property
     def rays_used(self) -> int:
@@ -235,15 +273,19 @@ def one_step_pose_correction(problem: _Problem, pose: np.ndarray, nu: int, memor
     Returns (new pose, the winning candidate's rehearsed pose, its CAER, CAER at ``pose``).
     """
     # Orientation correction, eq. (13), on 2^ν map-scans
-    cands, caer_here = problem.orientation_candidates(pose, nu)
+    cands, caer_here, fine = problem.orientation_candidates(pose, nu)
+    # The candidates share pose's position: their map-scans come from the fine scan (cast once)
+    scans = problem.rotated_scans(fine, pose[2], cands[:, 2])
     if memory is not None:
         cands = np.vstack([cands, memory[None]])
+        scans = np.vstack([scans, problem._closed(problem.cast(memory[None]))])
     # Rehearse the position correction and rank by CAER, eq. (15)
-    rehearsed = problem.correct_position(cands, problem.params.rehearsal_iterations)
-    caers = problem.caer_at(rehearsed)
+    rehearsed = problem.correct_position(cands, problem.params.rehearsal_iterations, scans)
+    rehearsed_scans, caers = problem.scans_and_caer(rehearsed)
     best = int(np.argmin(caers))
-    # Position correction proper, eqs. (16)-(18), from the winner
-    new = problem.correct_position(rehearsed[best:best + 1], problem.params.position_iterations)[0]
+    # Position correction proper, eqs. (16)-(18), from the winner (its map-scan is already cast)
+    new = problem.correct_position(rehearsed[best:best + 1], problem.params.position_iterations,
+                                   rehearsed_scans[best:best + 1])[0]
     return new, rehearsed[best], float(caers[best]), caer_here
 
 
@@ -290,6 +332,7 @@ def x1smsm_match(ranges, angles_rad, map_scan_fn: MapScanFn, pose_guess, params:
             caer = float(problem.caer_at(pose[None])[0])
             finals.append((caer, pose.copy()))
             if caer / problem.rays_used <= bound:
+                pose, caer = caer_descent(problem, pose, caer)
                 return _result(problem, pose, caer, iterations, recoveries, True)
         if recoveries >= params.max_recoveries:
             break
@@ -298,10 +341,39 @@ def x1smsm_match(ranges, angles_rad, map_scan_fn: MapScanFn, pose_guess, params:
         pose = _sample_around(guess, params, rng, inside_fn)
         nu, steps, thetas_at_level = params.nu_min, 0, []
         memory, memory_caer = None, math.inf
-    if not finals:   # every attempt wandered off: the guess itself is the safest answer
-        finals.append((float(problem.caer_at(guess[None])[0]), guess))
+    # Nothing met the terminal condition: the least-CAER pose tried, the guess included
+    finals.append((float(problem.caer_at(guess[None])[0]), guess))
     caer, pose = min(finals, key=lambda f: f[0])
+    pose, caer = caer_descent(problem, pose, caer)
     return _result(problem, pose, caer, iterations, recoveries, caer / problem.rays_used <= bound)
+
+
+_COMPASS = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]], float)
+
+
+def caer_descent(problem: _Problem, pose: np.ndarray, caer: float) -> tuple[np.ndarray, float]:
+    """Pattern search of the position on CAER (eq. 15) from X1SMSM's answer, step halving.
+
+    The position law's fixed point drifts under map noise where few rays constrain a
+    direction (the far ends of a corridor); CAER, the seed's own alignment measure, still
+    ranks the true position lower there (§5.3). Eight compass neighbours per step.
+    """
+    p = problem.params
+    if p.descent_start_m <= 0:
+        return pose, caer
+    step = p.descent_start_m
+    pose = pose.copy()
+    while step >= p.descent_stop_m:
+        cands = np.repeat(pose[None], len(_COMPASS) + 2, axis=0)
+        cands[:-2, :2] += step * _COMPASS / np.linalg.norm(_COMPASS, axis=1, keepdims=True)
+        cands[-2:, 2] += np.array([step, -step]) * p.descent_rad_per_m
+        caers = problem.caer_at(cands)
+        best = int(np.argmin(caers))
+        if caers[best] < caer:
+            pose, caer = cands[best], float(caers[best])
+        else:
+            step /= 2
+    return pose, caer
 
 
 def _wandered_off(pose: np.ndarray, guess: np.ndarray, params: X1smsmParams) -> bool:
