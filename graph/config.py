@@ -149,6 +149,10 @@ class LineLandmarks(_Strict):
     floor_sigma_alpha_rad: float = Field(0.017, gt=0, description="added in quadrature to a segment's α sigma")
     huber_scale: float = Field(1.345, gt=0, description="robust kernel width, in sigmas")
     min_length_m: float = Field(0.5, gt=0, description="shorter segments add no factor")
+    min_sightings: int = Field(2, ge=1, description="a wall seen by fewer consecutive keyframes adds no landmark")
+    max_span_keyframes: int = Field(
+        10, ge=1, description="a landmark's sightings span at most this many keyframes, then the wall continues "
+                              "as a new landmark (bounds iSAM2's cliques along corridors)")
     match_map: bool = Field(
         False, description="also match segments against every landmark (re-observed walls); quadratic in Python")
 
@@ -242,6 +246,42 @@ def _message(exc: SpotError) -> str:
     return text[len(exc.field) + 2:] if text.startswith(f"{exc.field}: ") else text
 
 
+class LocalisationMatcher(str, Enum):
+    """How a localisation session corrects a scan against its map."""
+
+    auto = "auto"        # X1SMSM for panoramic scans, ICP otherwise
+    x1smsm = "x1smsm"    # seed 004 (non-panoramic scans closed by an arc, §6.1)
+    icp = "icp"          # point-to-line ICP against the map's occupied cells, Censi covariance
+
+
+class LocalisationConfig(_Strict):
+    """A session that tracks the robot in a stored map instead of building one (graph.localisation).
+
+    Map frame = the stored map's frame. Set by the service from ``POST /v1/sessions``'s ``map``.
+    """
+
+    map_id: str | None = Field(None, description="the stored map (POST /v1/maps, or made from a session's map)")
+    initial_pose: Pose2DConfig | None = Field(
+        None, description="base pose in the map frame at the first scan; none: global localisation on it")
+    initial_sigma_m: float = Field(0.2, gt=0, description="initial position uncertainty, per axis")
+    initial_sigma_rad: float = Field(0.1, gt=0)
+    matcher: LocalisationMatcher = LocalisationMatcher.auto
+    occupied_threshold: float = Field(0.65, gt=0, lt=1, description="cells above this probability are walls")
+    range_sigma_m: float = Field(0.02, gt=0, description="laser range noise, for the ICP covariance")
+    covariance_inflation: float = Field(25.0, ge=1, description="variance factor on Censi's covariance")
+    max_correspondence_m: float = Field(0.5, gt=0, description="ICP association gate of the first iterations")
+    min_correspondence_m: float = Field(0.1, gt=0)
+    min_inlier_ratio: float = Field(0.3, ge=0, le=1, description="below it a match is not used")
+    max_rmse_m: float = Field(0.1, gt=0, description="above it a match is not used")
+    gate_chi2: float = Field(
+        21.1, gt=0, description="a match further from the prediction than this Mahalanobis distance is not used")
+    x1smsm_sigma_m: float = Field(0.03, gt=0, description="X1SMSM has no covariance: its position sigma")
+    x1smsm_sigma_rad: float = Field(0.01, gt=0)
+    global_spacing_m: float = Field(0.5, gt=0, description="hypothesis grid of global localisation")
+    global_headings: int = Field(8, ge=1, le=64, description="headings per hypothesis position")
+    global_top: int = Field(5, ge=1, le=50, description="best-CAER hypotheses registered by X1SMSM")
+
+
 class SessionConfig(_Strict):
     """Everything a session can be told; the defaults suit a 2D indoor robot."""
 
@@ -258,6 +298,8 @@ class SessionConfig(_Strict):
     map: MapConfig = Field(default_factory=MapConfig)
     lines: LineLandmarks = Field(default_factory=LineLandmarks)
     spots: SpotConfig = Field(default_factory=SpotConfig)
+    localisation: LocalisationConfig | None = Field(
+        None, description="present: localise in a stored map instead of mapping (see POST /v1/sessions `map`)")
     max_odometry_wait_s: float = Field(
         1.0, ge=0,
         description="a scan waits for odometry covering its stamp until a scan this much newer arrives",

@@ -91,7 +91,9 @@ class SlamPipeline:
         self._scan_rel: list[np.ndarray] = []    # pose of the scan in its keyframe
         self._matcher = SubmapMatcher(sm, self._icp)   # owns the local map of recent keyframes
         self._line_map = LineMap(AssociationParams(match_map=c.lines.match_map))
-        self._line_ids: set[int] = set()         # landmarks already in the graph
+        # Sightings of each wall (association id) not yet in the graph; graph landmark keys count up
+        self._line_tracks: dict[int, list[tuple[int, np.ndarray, tuple[float, float], np.ndarray]]] = {}
+        self._line_keys = 0
         self._spots = SpotAssociator(c.spots)
         self._pending_spots: list[tuple[float, int, SpotMeasurement, float | None, float | None]] = []
         self._spot_records: list[SpotRecord] = []
@@ -330,15 +332,38 @@ class SlamPipeline:
         t0 = time.perf_counter()
         segments, ids = observe_keyframe(self._line_map, points_laser, angle_increment,
                                          compose(base2map, self._base2laser), min_length_m=lc.min_length_m)
+        seen = set()
         for j, k in ids.items():
-            measured = (segments[j].rho, segments[j].alpha)
-            if k not in self._line_ids:
-                self._graph.add_line_landmark(k, landmark_from_observation(base2map, self._base2laser, measured))
-                self._line_ids.add(k)
-            self._graph.add_line_observation(node, k, measured, segments[j].covariance, self._base2laser,
-                                             (lc.floor_sigma_rho_m, lc.floor_sigma_alpha_rad), lc.huber_scale)
+            track = self._line_tracks.setdefault(k, [])
+            if track and node - track[0][0] >= lc.max_span_keyframes:
+                self._land_track(self._line_tracks.pop(k))
+                track = self._line_tracks.setdefault(k, [])
+            track.append((node, np.asarray(base2map, float), (segments[j].rho, segments[j].alpha),
+                          segments[j].covariance))
+            seen.add(k)
+        for k in [k for k in self._line_tracks if k not in seen]:
+            self._land_track(self._line_tracks.pop(k))
         timings = self.counters.timings_s
         timings["lines"] = timings.get("lines", 0.0) + time.perf_counter() - t0
+
+    def _land_track(self, track) -> None:
+        """A wall's run of sightings into the graph at once: one landmark and a factor per sighting.
+
+        Batched, so iSAM2 re-eliminates the keyframes a landmark ties together once, not at every
+        sighting; bounded (``lines.max_span_keyframes``), so a corridor wall seen from a hundred
+        keyframes does not tie them all into one dense clique -- it continues as a new landmark.
+        A wall seen fewer than ``lines.min_sightings`` times constrains too little and is left out.
+        """
+        lc = self.config.lines
+        if len(track) < lc.min_sightings:
+            return
+        key = self._line_keys
+        self._line_keys += 1
+        _, base2map, measured, _ = track[0]
+        self._graph.add_line_landmark(key, landmark_from_observation(base2map, self._base2laser, measured))
+        for node, _, measured, covariance in track:
+            self._graph.add_line_observation(node, key, measured, covariance, self._base2laser,
+                                             (lc.floor_sigma_rho_m, lc.floor_sigma_alpha_rad), lc.huber_scale)
 
     def line_landmarks(self) -> dict[int, np.ndarray]:
         """{k: (ρ m, α rad)} optimised line landmarks, map frame (empty unless lines are enabled)."""
@@ -388,7 +413,7 @@ class SlamPipeline:
                 "total_s": round(g.optimise_s, 4),
             },
             "loop_closures": dict(self._loops.counters.__dict__),
-            "lines": {"landmarks": len(self._line_ids), "factors": g.line_factors,
+            "lines": {"landmarks": self._line_keys, "factors": g.line_factors,
                       "factor_time_s": round(g.line_timer.seconds, 4)},
             "spots": {"received": c.spots_received, "pending": len(self._pending_spots),
                       "processed": len(self._spot_records),
