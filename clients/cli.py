@@ -195,6 +195,16 @@ def _bench_x1smsm_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_localise_command(args: argparse.Namespace) -> int:
+    # Imported here: the bench code loads only for this command
+    from clients.bench_localise import bench_localise
+
+    report = bench_localise(shared=args.shared, building=args.building, level=args.level, seed=args.seed,
+                            out_dir=Path(args.out), emit=lambda line: print(line, flush=True))
+    print(json.dumps(report))
+    return 0
+
+
 def _bench_load_command(args: argparse.Namespace) -> int:
     # Imported here: the bench code loads only for this command
     from clients.loadgen import bench_load
@@ -263,6 +273,18 @@ def _add_bench_commands(commands) -> None:
                    help="cases per environment and noise level (default 3)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.set_defaults(run=_bench_x1smsm_command)
+    p = benches.add_parser(
+        "localise", help="map a noisy shared log, then localise a replay of it in that map; score both",
+        description="Makes the noisy log with SHARED/bench/noisy_odometry.py, replays it through a mapping pipeline, "
+                    "writes its map as PGM + YAML, replays the log again through a localisation pipeline in that "
+                    "map (initial pose: the log's first odometry pose, the map's frame) and scores both "
+                    "trajectories with score.py. Prints the figures and last one JSON object.")
+    p.add_argument("--shared", default=None, metavar="PATH", help="the shared folder (default: ../shared)")
+    p.add_argument("--building", default="intel", choices=("intel", "aces"))
+    p.add_argument("--level", default="medium", choices=("low", "medium", "high"))
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", default="/tmp/cairn-bench-localise", metavar="DIR", help="logs, maps and TUM files")
+    p.set_defaults(run=_bench_localise_command)
     p = benches.add_parser(
         "spots", help="seed 001 ch. 5: the seed's EKF and UKF vs Cairn's factor graph on camera-spot measurements",
         description="Monte-Carlo runs of the seed's 5 m x 5 m room simulation (Table 1, its Q and R, true and "

@@ -13,7 +13,7 @@ from server.manager import SessionManager
 from server.metrics import Metrics
 from server.products import MapProducts
 from server.request_context import RequestContext
-from server.routes import batches, health, lines, maps, metrics, sessions, spots, trajectory
+from server.routes import batches, health, lines, localize, map_store, maps, metrics, sessions, spots, trajectory
 from server.routes import problem_responses
 from server.settings import Settings, get_settings
 from server.store import SqliteStore
@@ -81,7 +81,7 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     guarded = {"dependencies": auth.route_dependencies(settings.auth_enabled),
                "responses": problem_responses(400, *((401,) if settings.auth_enabled else ()), 422)}
-    for module in (sessions, batches, trajectory, maps, lines, spots, health):
+    for module in (sessions, batches, trajectory, maps, lines, spots, map_store, localize, health):
         app.include_router(module.router, **({} if module is health else guarded))
     app.include_router(metrics.router)
     document_bodies(app, *batches.OPENAPI_BODIES)

@@ -36,6 +36,20 @@ class UnknownSession(ServiceError):
         self.session_id = session_id
 
 
+class UnknownMap(ServiceError):
+    status, title, slug = 404, "Unknown map", "unknown-map"
+
+    def __init__(self, map_id: str):
+        super().__init__(f"no map with id {map_id!r}")
+        self.map_id = map_id
+
+
+class InvalidMap(ServiceError):
+    """An uploaded map (PGM + YAML) cannot be read, or a map source cannot be used."""
+
+    status, title, slug = 422, "Invalid map", "invalid-map"
+
+
 class BatchConflict(ServiceError):
     """The batch_id was already accepted with different content."""
 

@@ -14,6 +14,7 @@ from typing import Any
 
 from graph.config import SessionConfig
 from server.errors import SessionBacklogged, SessionLimit, UnknownSession
+from server.map_store import LocalisationMaps, localisation_factory
 from server.metrics import Metrics
 from server.schemas import BatchIn
 from server.store import AppendResult, SessionRecord, Store
@@ -50,6 +51,7 @@ class SessionManager:
         self._create_lock = threading.Lock()    # count-then-insert of a session is one step
         self._workers: dict[str, SessionWorker] = {}
         self._owners: dict[str, str | None] = {}
+        self.localisation_maps = LocalisationMaps(store)   # stored maps ready to localise in (server.map_store)
 
     # -- lifecycle -------------------------------------------------------------
     def start(self) -> None:
@@ -156,7 +158,8 @@ class SessionManager:
         return [w.pending_batches for w in workers]
 
     def _spawn(self, record: SessionRecord) -> None:
-        worker = SessionWorker(record.id, record.config, self.store, record.batches, self._factory,
+        factory = localisation_factory(self.localisation_maps, self._factory)
+        worker = SessionWorker(record.id, record.config, self.store, record.batches, factory,
                                metrics=self.metrics, compute_slots=self._compute_slots)
         with self._lock:
             self._workers[record.id] = worker

@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from frontends.spots import SpotError, SpotMeasurement, SpotRig
-from graph.config import SessionConfig
+from graph.config import Pose2DConfig, SessionConfig
 from server.errors import FieldError, LimitExceeded
 from server.settings import Settings
 
@@ -30,9 +30,20 @@ class _In(BaseModel):
 
 
 # -- sessions -----------------------------------------------------------------
+class MapSourceIn(_In):
+    """Where a localisation session's map comes from: a stored map, or another session's current map."""
+
+    map_id: str | None = Field(None, description="a map from POST /v1/maps (or made from a session earlier)")
+    session_id: str | None = Field(None, description="another session of the caller: its occupancy grid now")
+    resolution_m: float | None = Field(None, gt=0.005, le=2.0,
+                                       description="with session_id: m per cell (default: that session's)")
+
+
 class SessionCreate(_In):
     name: str | None = Field(None, max_length=200, description="free text; defaults to the id")
     config: SessionConfig | None = Field(None, description="per-session options; defaults for every field")
+    map: MapSourceIn | None = Field(None, description="localise in this map instead of mapping (server.map_store)")
+    initial_pose: Pose2DConfig | None = Field(None, description="with map: base pose in the map at the first scan")
 
 
 class SessionStatus(BaseModel):

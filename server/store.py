@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from server.errors import BatchConflict, FieldError, OdometrySourceConflict, StaleStamp, UnknownSession
+from server.errors import BatchConflict, FieldError, OdometrySourceConflict, StaleStamp, UnknownMap, UnknownSession
 
-SCHEMA_VERSION = 3          # 2: wheel and IMU streams; 3: session owner (hashed API key)
+SCHEMA_VERSION = 4          # 2: wheel and IMU streams; 3: session owner (hashed API key); 4: stored maps
 # Payload streams, each with its own "newer than the last accepted stamp" rule
 STREAMS = ("odometry", "scans", "wheels", "imu")
 
@@ -52,6 +52,20 @@ class SessionRecord:
         if self.wheels or self.imu:
             return "wheels"
         return None
+
+
+@dataclass(frozen=True)
+class MapRecord:
+    """A stored map: the ROS map_server pair (PGM bytes, YAML text) and optional wall segments (s, 4), m."""
+
+    id: str
+    name: str
+    created: float              # unix time, s
+    pgm: bytes
+    yaml: str
+    segments: list | None = None
+    source: str = "upload"      # "upload" or "session:<id>"
+    owner: str | None = None
 
 
 @dataclass(frozen=True)
@@ -124,6 +138,14 @@ class Store(ABC):
     def batches_after(self, session_id: str, after_seq: int, limit: int = 64) -> list[BatchRecord]:
         """Accepted batches with seq > after_seq, in seq order, at most ``limit``."""
 
+    def create_map(self, record: MapRecord) -> MapRecord:
+        """Durably store a map (schema 4)."""
+        raise NotImplementedError(f"{type(self).__name__} stores no maps")
+
+    def get_map(self, map_id: str) -> MapRecord:
+        """The stored map; raises UnknownMap."""
+        raise UnknownMap(map_id)
+
     @abstractmethod
     def close(self) -> None: ...
 
@@ -157,6 +179,16 @@ CREATE TABLE IF NOT EXISTS batches (
     n_scans     INTEGER NOT NULL,
     PRIMARY KEY (session_id, seq),
     UNIQUE (session_id, batch_id)
+);
+CREATE TABLE IF NOT EXISTS maps (
+    id       TEXT PRIMARY KEY,
+    name     TEXT NOT NULL,
+    created  REAL NOT NULL,
+    pgm      BLOB NOT NULL,
+    yaml     TEXT NOT NULL,
+    segments TEXT,
+    source   TEXT NOT NULL,
+    owner    TEXT
 );
 """
 
@@ -290,6 +322,24 @@ class SqliteStore(Store):
     def close(self) -> None:
         with self._lock:
             self._db.close()
+
+    # -- maps (schema 4; older files gain the table on open) ---------------------
+    def create_map(self, record: MapRecord) -> MapRecord:
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO maps (id, name, created, pgm, yaml, segments, source, owner) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (record.id, record.name, record.created, record.pgm, record.yaml,
+                 None if record.segments is None else json.dumps(record.segments), record.source, record.owner))
+        return record
+
+    def get_map(self, map_id: str) -> MapRecord:
+        with self._lock:
+            row = self._db.execute("SELECT id, name, created, pgm, yaml, segments, source, owner FROM maps"
+                                   " WHERE id = ?", (map_id,)).fetchone()
+        if row is None:
+            raise UnknownMap(map_id)
+        return MapRecord(row[0], row[1], row[2], bytes(row[3]), row[4],
+                         None if row[5] is None else json.loads(row[5]), row[6], row[7])
 
     # -- helpers --------------------------------------------------------------
     def _transaction(self):

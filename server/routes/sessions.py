@@ -6,6 +6,7 @@ from fastapi import APIRouter, Response, status
 from server.auth import CallerDep
 from server.deps import ManagerDep
 from server.manager import SessionManager
+from server.map_store import session_config_for
 from server.routes import problem_responses
 from server.schemas import SessionCreate, SessionList, SessionPublic, SessionStatus
 from server.store import SessionRecord
@@ -19,11 +20,15 @@ def session_public(manager: SessionManager, record: SessionRecord) -> SessionPub
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionPublic,
-             responses=problem_responses(422))
+             responses=problem_responses(404, 422))
 def create_session(manager: ManagerDep, caller: CallerDep, body: SessionCreate | None = None) -> SessionPublic:
-    """A new session, owned by the caller's API key (422 once the key holds CAIRN_MAX_SESSIONS_PER_KEY)."""
+    """A new session, owned by the caller's API key (422 once the key holds CAIRN_MAX_SESSIONS_PER_KEY).
+
+    With ``map``, a localisation session in a stored map or in another session's map (404 if unknown)."""
     body = body or SessionCreate()
-    return session_public(manager, manager.create(body.name, body.config, owner=caller))
+    # With a map source: a localisation session in that map (server.map_store)
+    config = session_config_for(manager, body.config, body.map, body.initial_pose, caller)
+    return session_public(manager, manager.create(body.name, config, owner=caller))
 
 
 @router.get("", response_model=SessionList)

@@ -1,0 +1,217 @@
+"""Stored maps and localisation sessions: the glue between the wire, the store and graph.localisation.
+
+A map is stored as the ROS map_server pair (PGM bytes + YAML text) it was uploaded as,
+or rendered from another session's published estimate (trinary, at that session's
+map resolution unless asked), with that session's line landmarks as wall segments
+when it had lines on. A localisation session's config names its map
+(``localisation.map_id``); its worker runs :class:`graph.localisation.LocalisationPipeline`.
+Maps are owned like sessions: another key's map is a 404.
+"""
+from __future__ import annotations
+
+import base64
+import binascii
+import hmac
+import io
+import threading
+import time
+import uuid
+from collections import OrderedDict
+
+import numpy as np
+
+from graph.config import LocalisationConfig, SessionConfig
+from graph.errors import GraphError
+from server.errors import FieldError, InvalidMap, ServiceError, UnknownMap, UnknownSession
+from server.map_schemas import LocalizeIn, LocalizeOut, MapPublic, MapSourceIn, MapUpload
+from server.store import MapRecord, Store
+
+MAP_ID_HEX = 12
+_CACHE_MAPS = 4
+
+
+class ScanNotLocalised(ServiceError):
+    """/localize: the scan could not be matched against the map from the hypothesis."""
+
+    status, title, slug = 422, "Scan not localised", "scan-not-localised"
+
+
+def new_map_id() -> str:
+    return "m" + uuid.uuid4().hex[:MAP_ID_HEX]
+
+
+def _visible(record: MapRecord, owner: str | None) -> bool:
+    return owner is None or (record.owner is not None and hmac.compare_digest(record.owner, owner))
+
+
+def get_map(store: Store, map_id: str, owner: str | None) -> MapRecord:
+    """The caller's map; another key's is reported as unknown."""
+    record = store.get_map(map_id)
+    if not _visible(record, owner):
+        raise UnknownMap(map_id)
+    return record
+
+
+def _grid(record_pgm: bytes, yaml: str):
+    """The occupancy grid of a PGM + YAML pair; InvalidMap naming the field at fault."""
+    from graph.render import MapFormatError, parse_map_yaml, read_map_yaml, read_pgm
+
+    try:
+        parse_map_yaml(yaml)
+    except MapFormatError as exc:
+        raise InvalidMap(f"map YAML: {exc}", [FieldError("yaml", str(exc))]) from None
+    try:
+        read_pgm(record_pgm)
+    except MapFormatError as exc:
+        raise InvalidMap(f"map image: {exc}", [FieldError("pgm_base64", str(exc))]) from None
+    return read_map_yaml(io.StringIO(yaml), record_pgm)
+
+
+def _check_usable(grid, segments) -> None:
+    from graph.localisation_map import LocalisationMap
+
+    try:
+        LocalisationMap(grid, None if segments is None else np.asarray(segments, float).reshape(-1, 2, 2))
+    except GraphError as exc:
+        raise InvalidMap(f"map cannot localise: {exc}", [FieldError("pgm_base64", str(exc))]) from None
+
+
+def map_from_upload(store: Store, body: MapUpload, owner: str | None) -> MapRecord:
+    """Check and store an uploaded map_server pair."""
+    try:
+        pgm = base64.b64decode(body.pgm_base64, validate=True)
+    except (binascii.Error, ValueError) as exc:
+        raise InvalidMap("pgm_base64 is not base64", [FieldError("pgm_base64", f"not base64: {exc}")]) from None
+    grid = _grid(pgm, body.yaml)
+    _check_usable(grid, body.segments)
+    map_id = new_map_id()
+    return store.create_map(MapRecord(map_id, body.name or map_id, time.time(), pgm, body.yaml,
+                                      None if body.segments is None else [list(s) for s in body.segments],
+                                      "upload", owner))
+
+
+def map_from_session(manager, source: MapSourceIn, owner: str | None) -> MapRecord:
+    """Store the current occupancy grid (and line landmarks, if it has them on) of one of the caller's sessions."""
+    from graph.line_map import landmark_endpoints, line_map_from_snapshot
+    from graph.occupancy import occupancy_from_snapshot
+    from graph.render import render_map_yaml, render_pgm
+
+    session_id = source.session_id
+    if owner is not None and not manager.owned_by(session_id, owner):
+        raise UnknownSession(session_id)
+    record = manager.get(session_id)
+    cfg = SessionConfig.model_validate(record.config)
+    snapshot = manager.worker(session_id).published.snapshot
+    if len(snapshot.keyframe_index) == 0:
+        raise InvalidMap(f"session {session_id!r} has no map yet (no processed scan)",
+                         [FieldError("map.session_id", "no processed scan yet")])
+    grid = occupancy_from_snapshot(snapshot, source.resolution_m or cfg.map.resolution_m, cfg.map)
+    segments = None
+    if cfg.lines.enabled:
+        ends = landmark_endpoints(line_map_from_snapshot(snapshot))
+        segments = ends.reshape(-1, 4).tolist() if len(ends) else None
+    _check_usable(grid, segments)
+    map_id = new_map_id()
+    return manager.store.create_map(MapRecord(map_id, f"{record.name} map", time.time(), render_pgm(grid),
+                                              render_map_yaml(grid, "map.pgm"), segments,
+                                              f"session:{session_id}", owner))
+
+
+def map_public(record: MapRecord) -> MapPublic:
+    from graph.render import parse_map_yaml, read_pgm
+
+    meta = parse_map_yaml(record.yaml)
+    h, w = read_pgm(record.pgm).shape
+    return MapPublic(id=record.id, name=record.name, created=record.created, source=record.source, width=w,
+                     height=h, resolution_m=meta.resolution_m, origin=meta.origin,
+                     segments=len(record.segments or []))
+
+
+def session_config_for(manager, config: SessionConfig | None, source: MapSourceIn | None, initial_pose,
+                       owner: str | None) -> SessionConfig | None:
+    """The config of a new session: with a map source, a localisation session in that map."""
+    if source is None:
+        return config
+    if (source.map_id is None) == (source.session_id is None):
+        raise InvalidMap("name exactly one of map.map_id and map.session_id",
+                         [FieldError("map", "exactly one of map_id, session_id")])
+    map_id = source.map_id
+    if map_id is None:
+        map_id = map_from_session(manager, source, owner).id
+    else:
+        get_map(manager.store, map_id, owner)
+    config = config or SessionConfig()
+    loc = config.localisation or LocalisationConfig()
+    loc = loc.model_copy(update={"map_id": map_id, **({"initial_pose": initial_pose} if initial_pose else {})})
+    return config.model_copy(update={"localisation": loc})
+
+
+class LocalisationMaps:
+    """LocalisationMaps built from stored maps, a few kept (building one takes a kd-tree and a distance transform)."""
+
+    def __init__(self, store: Store):
+        self._store = store
+        self._lock = threading.Lock()
+        self._cache: OrderedDict[tuple, object] = OrderedDict()
+
+    def get(self, map_id: str, occupied_threshold: float):
+        from graph.localisation_map import LocalisationMap
+
+        key = (map_id, occupied_threshold)
+        with self._lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+        record = self._store.get_map(map_id)
+        segs = None if record.segments is None else np.asarray(record.segments, float).reshape(-1, 2, 2)
+        lmap = LocalisationMap(_grid(record.pgm, record.yaml), segs, occupied_threshold)
+        with self._lock:
+            self._cache[key] = lmap
+            while len(self._cache) > _CACHE_MAPS:
+                self._cache.popitem(last=False)
+        return lmap
+
+
+def localisation_factory(maps: LocalisationMaps, fallback):
+    """A pipeline factory: LocalisationPipeline for configs with a localisation section, else ``fallback``."""
+    def build(config: SessionConfig):
+        if config.localisation is None or config.localisation.map_id is None:
+            return fallback(config)
+        from graph.localisation import LocalisationPipeline
+
+        return LocalisationPipeline(config, maps.get(config.localisation.map_id,
+                                                     config.localisation.occupied_threshold))
+    return build
+
+
+def localize(manager, maps: LocalisationMaps, session_id: str, body: LocalizeIn) -> LocalizeOut:
+    """Correct a pose hypothesis (or find the pose, none given) of one scan in a localisation session's map."""
+    from frontends.errors import CairnError
+    from frontends.scan import LaserScan
+    from graph.config import LocalisationMatcher
+    from graph.localisation import localise_globally, match_scan
+
+    cfg = SessionConfig.model_validate(manager.get(session_id).config)
+    if cfg.localisation is None or cfg.localisation.map_id is None:
+        raise InvalidMap("this is a mapping session; /localize needs a session created with a map",
+                         [FieldError("session_id", "not a localisation session")])
+    loc = cfg.localisation if body.matcher is None else cfg.localisation.model_copy(
+        update={"matcher": LocalisationMatcher(body.matcher)})
+    errors = body.scan.field_errors("scan")
+    if errors:
+        raise InvalidMap("the scan is inconsistent", errors)
+    s = body.scan
+    scan = LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
+                     range_min=s.range_min, range_max=s.range_max, ranges=np.array(s.ranges, float))
+    lmap = maps.get(loc.map_id, loc.occupied_threshold)
+    base2laser = np.array([cfg.base2laser.x, cfg.base2laser.y, cfg.base2laser.theta])
+    try:
+        if body.pose is None:
+            m = localise_globally(lmap, scan, base2laser, loc)
+        else:
+            m = match_scan(lmap, scan, base2laser, np.array([body.pose.x, body.pose.y, body.pose.theta]), loc)
+    except CairnError as exc:
+        raise ScanNotLocalised(f"the scan could not be matched: {exc}", [FieldError("scan", str(exc))]) from None
+    return LocalizeOut(pose={"x": float(m.pose[0]), "y": float(m.pose[1]), "theta": float(m.pose[2])},
+                       covariance=np.asarray(m.covariance, float).ravel().tolist(), matcher=m.matcher,
+                       usable=m.usable, quality=m.quality, map_id=loc.map_id)

@@ -1,0 +1,109 @@
+"""Localisation in a stored map (graph.localisation) on the simulator: tracking, X1SMSM, global, the store."""
+from __future__ import annotations
+
+import math
+import sqlite3
+import time
+
+import numpy as np
+import pytest
+
+from clients.sim import l_shaped_floor, simulate_run
+from frontends.pose2d import compose
+from graph.config import SessionConfig
+from graph.localisation import LocalisationPipeline, localise_globally, match_scan
+from graph.localisation_map import LocalisationMap
+from server.errors import UnknownMap
+from server.map_store import get_map
+from server.store import MapRecord, SqliteStore
+from localisation_helpers import floor_grid, floor_map_files, panoramic_scans, position_rmse
+
+
+def localisation_config(**loc) -> SessionConfig:
+    return SessionConfig.model_validate({"localisation": {"map_id": "test", **loc}})
+
+
+def test_tracks_a_drifting_run_far_better_than_odometry():
+    plan = l_shaped_floor()
+    run = simulate_run(plan, 150, np.random.default_rng(0), "high")
+    lmap = LocalisationMap(floor_grid(plan.walls))
+    x0 = run.true_poses[0]
+    cfg = localisation_config(initial_pose={"x": x0[0], "y": x0[1], "theta": x0[2]})
+    pipeline = LocalisationPipeline(cfg.model_copy(update={"base2laser": cfg.base2laser.model_copy(
+        update=dict(zip("xy", run.base2laser[:2]), theta=run.base2laser[2]))}), lmap)
+    for t, odom, scan in zip(run.stamps, run.odom_poses, run.scans):
+        pipeline.add_odometry(t, odom)
+        pipeline.add_scan(scan)
+    snap = pipeline.snapshot()
+    assert len(snap.stamps) == len(run.scans) and snap.covariances.shape == (150, 3, 3)
+    est, odo = position_rmse(snap.poses, run.true_poses), position_rmse(run.odom_poses, run.true_poses)
+    assert est < 0.05 and est < 0.2 * odo, (est, odo)
+    assert pipeline.status()["localisation"]["matches_used"] >= 140
+
+
+def test_panoramic_scans_are_matched_by_x1smsm():
+    walls = l_shaped_floor().walls
+    rng = np.random.default_rng(1)
+    truth = np.array([3.0, 5.0, 0.4])
+    scan = panoramic_scans(walls, [truth], [0.0], rng)[0]
+    lmap = LocalisationMap(floor_grid(walls))
+    t0 = time.perf_counter()
+    m = match_scan(lmap, scan, np.zeros(3), truth + np.array([0.15, -0.1, 0.3]), localisation_config().localisation)
+    assert time.perf_counter() - t0 < 2.0
+    assert m.matcher == "x1smsm" and m.usable, m.quality
+    assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.05 and abs(m.pose[2] - truth[2]) < math.radians(1.5), m.pose
+
+
+def test_global_localisation_without_a_hypothesis():
+    walls = l_shaped_floor().walls
+    truth = np.array([9.0, 5.0, -1.0])                                    # room B
+    scan = panoramic_scans(walls, [truth], [0.0], np.random.default_rng(2))[0]
+    lmap = LocalisationMap(floor_grid(walls))
+    m = localise_globally(lmap, scan, np.zeros(3), localisation_config(global_spacing_m=1.0,
+                                                                        global_headings=1).localisation)
+    assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.1 and abs(m.pose[2] - truth[2]) < math.radians(2), m.pose
+
+
+def test_icp_match_of_a_180_degree_scan_has_a_covariance():
+    plan = l_shaped_floor()
+    run = simulate_run(plan, 3, np.random.default_rng(3), "none")
+    lmap = LocalisationMap(floor_grid(plan.walls))
+    truth = run.true_poses[1]
+    m = match_scan(lmap, run.scans[1], run.base2laser, compose(truth, [0.1, -0.08, 0.05]),
+                   localisation_config().localisation)
+    assert m.matcher == "icp" and m.usable
+    assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.05
+    assert np.all(np.linalg.eigvalsh(m.covariance) > 0)
+
+
+def test_store_migration_keeps_old_files_and_adds_maps(tmp_path):
+    path = tmp_path / "old.sqlite3"
+    db = sqlite3.connect(path)   # a schema-3 file: sessions and batches, no maps table
+    db.executescript("""
+        CREATE TABLE sessions (id TEXT PRIMARY KEY, name TEXT NOT NULL, config TEXT NOT NULL, created REAL NOT NULL,
+            deleted INTEGER NOT NULL DEFAULT 0, batches INTEGER NOT NULL DEFAULT 0, odometry INTEGER NOT NULL DEFAULT 0,
+            scans INTEGER NOT NULL DEFAULT 0, last_odometry_stamp REAL, last_scan_stamp REAL,
+            wheels INTEGER NOT NULL DEFAULT 0, imu INTEGER NOT NULL DEFAULT 0, last_wheels_stamp REAL,
+            last_imu_stamp REAL, owner TEXT);
+        CREATE TABLE batches (session_id TEXT NOT NULL REFERENCES sessions(id), seq INTEGER NOT NULL,
+            batch_id TEXT NOT NULL, payload TEXT NOT NULL, digest TEXT NOT NULL, received REAL NOT NULL,
+            n_odometry INTEGER NOT NULL, n_scans INTEGER NOT NULL, PRIMARY KEY (session_id, seq),
+            UNIQUE (session_id, batch_id));
+        INSERT INTO sessions (id, name, config, created) VALUES ('s1', 'old', '{}', 1.0);
+        PRAGMA user_version=3;""")
+    db.close()
+    store = SqliteStore(path)
+    assert [s.id for s in store.list_sessions()] == ["s1"]
+    pgm, yaml = floor_map_files(l_shaped_floor().walls)
+    store.create_map(MapRecord("m1", "floor", 2.0, pgm, yaml, [[0, 0, 1, 0]], "upload", owner="key-a"))
+    store.close()
+    reopened = SqliteStore(path)
+    record = reopened.get_map("m1")
+    assert record.pgm == pgm and record.yaml == yaml and record.segments == [[0, 0, 1, 0]]
+    assert get_map(reopened, "m1", "key-a").id == "m1"
+    with pytest.raises(UnknownMap):
+        get_map(reopened, "m1", "key-b")                 # another key's map is unknown to it
+    with pytest.raises(UnknownMap):
+        reopened.get_map("absent")
+    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == 4
+    reopened.close()
