@@ -182,6 +182,7 @@ class SlamPipeline:
         """Spots up to the last processed scan: anchor each to a keyframe, find its wall, add its factor."""
         last = self._scan_stamps[-1]
         added = False
+        landmarks = None                         # the line landmarks, read once per call
         while self._pending_spots and self._pending_spots[0][0] <= last:
             stamp, _, spot, sigma_px, sigma_range_m = self._pending_spots.pop(0)
             i = bisect.bisect_right(self._scan_stamps, stamp) - 1
@@ -194,8 +195,9 @@ class SlamPipeline:
                 rel = compose(rel, between(self._scan_odom[i], self._odom.interpolate(stamp)[0]))
             node = self._scan_kf[i]
             base2map = compose(self._graph.pose(node), rel)
-            landmarks = ({k: (self._graph.line_key(k), line) for k, line in self._graph.line_landmarks().items()}
-                         if self.config.lines.enabled else {})
+            if landmarks is None:
+                landmarks = ({k: (self._graph.line_key(k), line) for k, line in self._graph.line_landmarks().items()}
+                             if self.config.lines.enabled else {})
             record, factor = self._spots.observe(stamp, spot, sigma_px, sigma_range_m, node,
                                                  self._graph.pose_key(node), rel, base2map, landmarks)
             self._spot_records.append(record)

@@ -166,10 +166,21 @@ class SpotAssociator:
         return record, factor
 
 
-def _nearest_line(point_map_xy, landmarks: dict[int, np.ndarray], gate_m: float) -> int | None:
-    """The one line landmark within ``gate_m`` of the point (none if zero or several qualify)."""
+def _nearest_line(point_map_xy, landmarks: dict[int, np.ndarray], gate_m: float,
+                  same_wall_rad: float = math.radians(5.0)) -> int | None:
+    """The line landmark nearest the point within ``gate_m``; None if none is, or if the ones that are
+    disagree in direction by more than ``same_wall_rad`` (a corner: which wall is ambiguous).
+
+    A long wall is several landmarks (bounded spans), all within the gate and parallel: one wall.
+    """
     ids = np.fromiter(landmarks.keys(), int)
     lines = np.asarray(list(landmarks.values()), float).reshape(-1, 2)
     dist = np.abs(np.cos(lines[:, 1]) * point_map_xy[0] + np.sin(lines[:, 1]) * point_map_xy[1] - lines[:, 0])
     near = np.flatnonzero(dist <= gate_m)
-    return int(ids[near[0]]) if len(near) == 1 else None
+    if len(near) == 0:
+        return None
+    # directions modulo π (a normal may point either way)
+    spread = np.abs(np.remainder(lines[near, 1] - lines[near[0], 1] + np.pi / 2, np.pi) - np.pi / 2)
+    if spread.max() > same_wall_rad:
+        return None
+    return int(ids[near[np.argmin(dist[near])]])

@@ -130,3 +130,18 @@ def test_offset_factors_jacobians_match_numerical_ones():
     g = offset_spot_on_line_factor(X(0), line_key, rel, np.array([5.0, 0.2]), gtsam.noiseModel.Isotropic.Sigma(1, 1.0))
     h_pose = g.linearize(values).jacobian()[0][:, :3]
     np.testing.assert_allclose(h_pose, _numerical_jacobian(g, values, X(0)), atol=1e-5)
+
+
+def test_without_a_wall_map_spots_land_on_line_landmarks(square_run):
+    run = square_run
+    config = spot_config(None, lines={"enabled": True}, loop_closure={"enabled": False})
+    pipeline = SlamPipeline(config)
+    feed(pipeline, run, config.spots.rig(), np.random.default_rng(5), True)
+    spots = pipeline.snapshot().spots
+    on_lines = [s for s in spots if s["landmark"] is not None]
+    assert pipeline.status()["spots"]["factors"] == len(on_lines) > 0.5 * len(spots)
+    assert all(s["wall"] is None for s in spots)
+    landmarks = pipeline.line_landmarks()
+    for s in on_lines[::10]:
+        rho, alpha = landmarks[s["landmark"]]
+        assert abs(math.cos(alpha) * s["point"][0] + math.sin(alpha) * s["point"][1] - rho) < 0.1
