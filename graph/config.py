@@ -157,6 +157,25 @@ class LineLandmarks(_Strict):
         False, description="also match segments against every landmark (re-observed walls); quadratic in Python")
 
 
+class MapRefinement(_Strict):
+    """Matching every keyframe against the other passes near it when the session settles (graph.refinement).
+
+    Off by default: it costs about 4 ms per keyframe at the end of a run (Intel: 4 s).
+    """
+
+    enabled: bool = Field(False, description="refine the map each time the session settles (flush, idle)")
+    radius_m: float = Field(3.0, gt=0, description="keyframes this close make a keyframe's local map")
+    min_gap_keyframes: int = Field(10, ge=1, description="except those this close along the path")
+    min_neighbours: int = Field(3, ge=1)
+    voxel_m: float = Field(0.05, gt=0)
+    max_correction_m: float = Field(0.2, gt=0, description="larger corrections are loop closures' business")
+    max_correction_rad: float = Field(0.05, gt=0)
+    min_inlier_ratio: float = Field(0.5, ge=0, le=1)
+    max_rmse_m: float = Field(0.05, gt=0)
+    min_conditioning: float = Field(0.2, ge=0, le=1, description="smallest/largest eigenvalue of the match's "
+                                                                 "position information: a corridor does not count")
+
+
 class CameraConfig(_Strict):
     """A pinhole camera on the base (seed 001 §2.5): intrinsics fx/fy/cx/cy in px, or a focal length and
     pixel pitch (square pixels, principal point at the image centre); its pose in the base frame."""
@@ -298,6 +317,7 @@ class SessionConfig(_Strict):
     map: MapConfig = Field(default_factory=MapConfig)
     lines: LineLandmarks = Field(default_factory=LineLandmarks)
     spots: SpotConfig = Field(default_factory=SpotConfig)
+    refinement: MapRefinement = Field(default_factory=MapRefinement)
     localisation: LocalisationConfig | None = Field(
         None, description="present: localise in a stored map instead of mapping (see POST /v1/sessions `map`)")
     max_odometry_wait_s: float = Field(

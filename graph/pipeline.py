@@ -32,6 +32,7 @@ from graph.line_factors import landmark_from_observation
 from graph.line_map import observe_keyframe
 from graph.local_matching import SubmapMatcher, inverse_psd
 from graph.loops import LoopCloser
+from graph.refinement import refinement_constraints
 from graph.snapshot import Snapshot
 from graph.spot_map import SpotAssociator, SpotRecord
 
@@ -98,6 +99,8 @@ class SlamPipeline:
         self._pending_spots: list[tuple[float, int, SpotMeasurement, float | None, float | None]] = []
         self._spot_records: list[SpotRecord] = []
         self._scan_odom: list[np.ndarray] = []   # odometry pose at each processed scan, for spot offsets
+        self._refined = 0                         # keyframes before this one have been refined
+        self._refinement_constraints = 0
         self._last_scan_stamp = -np.inf
         self._version = 0
         self.counters = _Counters()
@@ -367,6 +370,25 @@ class SlamPipeline:
             self._graph.add_line_observation(node, key, measured, covariance, self._base2laser,
                                              (lc.floor_sigma_rho_m, lc.floor_sigma_alpha_rad), lc.huber_scale)
 
+    def settle(self) -> None:
+        """The session is idle: refine the map if the config asks (graph.refinement), keyframes not yet refined."""
+        cfg = self.config.refinement
+        if not cfg.enabled or len(self._keyframes) <= self._refined:
+            return
+        t0 = time.perf_counter()
+        constraints = refinement_constraints(
+            self._graph.poses(), [kf.scan for kf in self._keyframes], range(self._refined, len(self._keyframes)),
+            self._icp, cfg, self.config.scan_matching.covariance_inflation)
+        self._refined = len(self._keyframes)
+        for c in constraints:
+            self._graph.add_between(c.j, c.k, c.measurement, inverse_psd(start_to_end_frame(c.measurement, c.covariance)),
+                                    "refinement", robust=True)
+        if constraints:
+            self._graph.reoptimise_batch()
+        self._refinement_constraints += len(constraints)
+        timings = self.counters.timings_s
+        timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t0
+
     def line_landmarks(self) -> dict[int, np.ndarray]:
         """{k: (ρ m, α rad)} optimised line landmarks, map frame (empty unless lines are enabled)."""
         return self._graph.line_landmarks()
@@ -422,6 +444,7 @@ class SlamPipeline:
                       "factors": sum(r.has_factor for r in self._spot_records),
                       "before_first_scan": c.spots_before_first_scan,
                       "factor_time_s": round(self._spots.timer.seconds, 4)},
+            "refinement": {"keyframes_refined": self._refined, "constraints": self._refinement_constraints},
             "odometry_calibration": self._calibration.summary(),
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
         }

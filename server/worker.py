@@ -252,6 +252,9 @@ class SessionWorker:
                 with self._cond:
                     self._settle_requested = False
                 with self._slots:
+                    settle = getattr(pipeline, "settle", None)   # map refinement, when configured
+                    if settle is not None:
+                        self._guard(settle)
                     self._publish(pipeline, self._processed_seq, settled=True)
             idle_since = time.monotonic()
 
