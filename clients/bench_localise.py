@@ -74,6 +74,7 @@ def map_of(est_status_snapshot) -> tuple[bytes, str]:
 
 def bench_localise(shared: str | Path | None = None, building: str = "intel", level: str = "medium", seed: int = 1,
                    out_dir: Path = DEFAULT_OUT, max_scans: int | None = None,
+                   mapping_config: dict[str, Any] | None = None,
                    emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
     """Run the four steps; returns the figures of the mapping and the localisation estimates."""
     shared = check_shared_dir(shared)
@@ -83,7 +84,7 @@ def bench_localise(shared: str | Path | None = None, building: str = "intel", le
     out = Path(out_dir)
     mapping_tum, loc_tum = out / f"{case.name}-mapping.tum", out / f"{case.name}-localisation.tum"
     # 2. the mapping session
-    snapshot = _mapping_snapshot(carmen, mapping_tum)
+    snapshot = _mapping_snapshot(carmen, mapping_tum, mapping_config)
     pgm, yaml = map_of(snapshot)
     (out / f"{case.name}-map.pgm").write_bytes(pgm)
     (out / f"{case.name}-map.yaml").write_text(yaml.replace("image: map.pgm", f"image: {case.name}-map.pgm"))
@@ -103,17 +104,19 @@ def bench_localise(shared: str | Path | None = None, building: str = "intel", le
             "localisation_wall_s": round(run["wall_s"], 2), "localisation_status": run["status"]["localisation"]}
 
 
-def _mapping_snapshot(carmen, est_path: Path):
-    """Replay through a SlamPipeline like ``cairn bench slam`` and keep its final snapshot."""
+def _mapping_snapshot(carmen, est_path: Path, config: dict[str, Any] | None = None):
+    """Replay through a SlamPipeline like ``cairn bench slam``, settle it as a flush would, keep its snapshot."""
     from frontends.scan import LaserScan
+    from graph.config import SessionConfig
     from graph.exports import write_tum_trajectory
     from graph.pipeline import SlamPipeline
 
-    pipeline = SlamPipeline()
+    pipeline = SlamPipeline(SessionConfig.model_validate(config or {}))
     for s in carmen:
         pipeline.add_odometry(s.stamp, s.odom)
         pipeline.add_scan(LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
                                     range_min=carmen.range_min_m, range_max=carmen.max_range_m, ranges=s.ranges))
+    pipeline.settle()
     snap = pipeline.snapshot()
     write_tum_trajectory(est_path, snap.stamps, snap.poses)
     return snap

@@ -200,7 +200,8 @@ def _bench_localise_command(args: argparse.Namespace) -> int:
     from clients.bench_localise import bench_localise
 
     report = bench_localise(shared=args.shared, building=args.building, level=args.level, seed=args.seed,
-                            out_dir=Path(args.out), emit=lambda line: print(line, flush=True))
+                            out_dir=Path(args.out), mapping_config=parse_config(args.mapping_config),
+                            emit=lambda line: print(line, flush=True))
     print(json.dumps(report))
     return 0
 
@@ -284,6 +285,8 @@ def _add_bench_commands(commands) -> None:
     p.add_argument("--level", default="medium", choices=("low", "medium", "high"))
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default="/tmp/cairn-bench-localise", metavar="DIR", help="logs, maps and TUM files")
+    p.add_argument("--mapping-config", default=None, metavar="JSON_OR_PATH",
+                   help="the mapping session's config, JSON or file (default: the defaults)")
     p.set_defaults(run=_bench_localise_command)
     p = benches.add_parser(
         "spots", help="seed 001 ch. 5: the seed's EKF and UKF vs Cairn's factor graph on camera-spot measurements",
