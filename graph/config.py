@@ -160,7 +160,10 @@ class LineLandmarks(_Strict):
 class MapRefinement(_Strict):
     """Matching every keyframe against the other passes near it when the session settles (graph.refinement).
 
-    Off by default: it costs about 4 ms per keyframe at the end of a run (Intel: 4 s).
+    Off by default: it costs about 4 ms per keyframe at the end of a run (Intel: 4 s). It runs
+    whenever the session settles, over the keyframes since the last time, so the refined estimate
+    depends on when the session went idle: a session rebuilt after a restart (which settles once)
+    can differ slightly from one that settled several times.
     """
 
     enabled: bool = Field(False, description="refine the map each time the session settles (flush, idle)")
