@@ -22,21 +22,20 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from frontends.errors import CairnError
 from frontends.icp import IcpParams, match
-from frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covariance
+from frontends.odometry import AlphaNoise, increment_with_covariance
 from frontends.pose2d import compose, compose_jacobians, invert, wrap_angle
 from frontends.scan import LaserScan, voxel_downsample
-from frontends.wheels import WheelImuOdometry
 from frontends.x1smsm import X1smsmParams, close_scan, global_localise, x1smsm_match
 from graph.config import LocalisationConfig, LocalisationMatcher, SessionConfig
-from graph.errors import GraphError, OutOfOrder
+from graph.errors import GraphError
 from graph.localisation_map import LocalisationMap
+from graph.measurement_input import MeasurementInput
 from graph.snapshot import Snapshot
 
 log = logging.getLogger(__name__)
@@ -168,10 +167,7 @@ def kalman_fuse(x_pred, p_pred, z, r) -> tuple[np.ndarray, np.ndarray, float]:
 
 @dataclass
 class _Counters:
-    odometry_received: int = 0
-    scans_received: int = 0
     scans_processed: int = 0
-    scans_without_odometry: int = 0
     matches_used: int = 0
     matches_poor: int = 0
     matches_gated: int = 0
@@ -195,10 +191,7 @@ class LocalisationPipeline:
         c = config
         self._base2laser = np.array([c.base2laser.x, c.base2laser.y, c.base2laser.theta])
         self._noise = AlphaNoise(**c.odometry_noise.model_dump())
-        self._odom = OdometryBuffer()
-        self._wheels = None
-        self._pending: deque[LaserScan] = deque()
-        self._last_scan_stamp = -math.inf
+        self._input = MeasurementInput(c.wheels, c.max_odometry_wait_s, self._process)
         self._x: np.ndarray | None = None           # base2map
         self._p: np.ndarray | None = None
         self._last_odom = None                      # (pose, uncertainty) at the last processed scan
@@ -214,56 +207,24 @@ class LocalisationPipeline:
     # ------------------------------------------------------------------ input
     def add_odometry(self, stamp: float, pose, covariance=None, transition=None) -> None:
         """odom2base (3,) at ``stamp``; covariance (3, 3) or None; see SlamPipeline.add_odometry."""
-        latest = self._odom.latest_stamp
-        if latest is not None and stamp <= latest:
-            raise OutOfOrder(f"odometry stamp {stamp} is not after {latest}")
-        self._odom.add(stamp, pose, covariance, transition)
-        self.counters.odometry_received += 1
-        self._drain()
+        self._input.add_odometry(stamp, pose, covariance, transition)
 
     def add_wheel_ticks(self, stamp: float, left_ticks: float, right_ticks: float) -> None:
-        for out in self._wheel_odometry().add_wheels(stamp, left_ticks, right_ticks):
-            self.add_odometry(out.stamp, out.pose, out.covariance, out.transition)
+        self._input.add_wheel_ticks(stamp, left_ticks, right_ticks)
 
     def add_imu(self, stamp: float, yaw_rate: float) -> None:
-        for out in self._wheel_odometry().add_imu(stamp, yaw_rate):
-            self.add_odometry(out.stamp, out.pose, out.covariance, out.transition)
-
-    def _wheel_odometry(self):
-        if self._wheels is None:
-            self._wheels = WheelImuOdometry.from_config(self.config.wheels)
-        return self._wheels
+        self._input.add_imu(stamp, yaw_rate)
 
     def add_scan(self, scan: LaserScan) -> None:
-        newest = self._pending[-1].stamp if self._pending else self._last_scan_stamp
-        if scan.stamp <= newest:
-            raise OutOfOrder(f"scan stamp {scan.stamp} is not after {newest}")
-        self._pending.append(scan)
-        self.counters.scans_received += 1
-        self._drain()
+        self._input.add_scan(scan)
 
     def add_spot(self, *args, **kwargs) -> None:
         """Camera spots are not used in localisation; counted only."""
         self.counters.spots_ignored += 1
 
-    def _drain(self) -> None:
-        wait = self.config.max_odometry_wait_s
-        while self._pending:
-            scan = self._pending[0]
-            if self._odom.covers(scan.stamp):
-                self._pending.popleft()
-                self._process(scan, *self._odom.interpolate(scan.stamp))
-            elif self._pending[-1].stamp - scan.stamp >= wait:
-                self._pending.popleft()
-                self.counters.scans_without_odometry += 1
-                self._process(scan, *(self._odom.interpolate(scan.stamp) if len(self._odom) else (np.zeros(3), None)))
-            else:
-                break
-
     # ------------------------------------------------------------- processing
     def _process(self, scan: LaserScan, odom: np.ndarray, odom_unc) -> None:
-        self._last_scan_stamp = scan.stamp
-        self._odom.prune(scan.stamp)
+        self._input.odometry.prune(scan.stamp)
         t0 = time.perf_counter()
         if self._x is None:
             self._start(scan)
@@ -335,11 +296,11 @@ class LocalisationPipeline:
         return {
             "mode": "localisation",
             "map_id": self.cfg.map_id,
-            "odometry_received": c.odometry_received,
-            "scans_received": c.scans_received,
+            "odometry_received": self._input.odometry_received,
+            "scans_received": self._input.scans_received,
             "scans_processed": c.scans_processed,
-            "scans_pending": len(self._pending),
-            "scans_without_odometry": c.scans_without_odometry,
+            "scans_pending": self._input.scans_pending,
+            "scans_without_odometry": self._input.scans_without_odometry,
             "keyframes": len(self._kf_index),
             "last_stamp": self._stamps[-1] if self._stamps else None,
             "localisation": {"matches_used": c.matches_used, "matches_poor": c.matches_poor,

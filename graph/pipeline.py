@@ -9,7 +9,6 @@ from __future__ import annotations
 import bisect
 import logging
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,20 +17,19 @@ from frontends.calibration import OdometryCalibrator
 from frontends.fusion import covariance_intersection
 from frontends.icp import IcpParams
 from frontends.line_association import AssociationParams, LineMap
-from frontends.odometry import (AlphaNoise, OdometryBuffer, PoseUncertainty, increment_with_covariance,
+from frontends.odometry import (AlphaNoise, PoseUncertainty, increment_with_covariance,
                                 start_to_end_frame)
 from frontends.pose2d import between, compose, wrap_angle
 from frontends.scan import LaserScan
 from frontends.spots import SpotMeasurement
 from frontends.submap import OrientedScan, assemble_reference, orient_scan
-from frontends.wheels import WheelImuOdometry
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
-from graph.errors import OutOfOrder
 from graph.line_factors import landmark_from_observation
 from graph.line_map import observe_keyframe
 from graph.local_matching import SubmapMatcher, inverse_psd
 from graph.loops import LoopCloser
+from graph.measurement_input import MeasurementInput
 from graph.refinement import refinement_constraints
 from graph.snapshot import Snapshot
 from graph.spot_map import SpotAssociator, SpotRecord
@@ -52,10 +50,7 @@ class _Keyframe:
 
 @dataclass
 class _Counters:
-    odometry_received: int = 0
-    scans_received: int = 0
     scans_processed: int = 0
-    scans_without_odometry: int = 0
     spots_received: int = 0
     spots_before_first_scan: int = 0
     timings_s: dict = field(default_factory=lambda: {"scan_matching": 0.0, "fusion": 0.0, "optimisation": 0.0})
@@ -81,10 +76,9 @@ class SlamPipeline:
         self._path_m: list[float] = []          # distance travelled to each keyframe
         self._chain: list[np.ndarray] = []      # keyframe poses composed from sequential edges only
         self._drift_var: list[np.ndarray] = []  # chain variance (m^2, rad^2) to each keyframe
-        self._odom = OdometryBuffer()
+        self._input = MeasurementInput(c.wheels, c.max_odometry_wait_s, self._process, self._drain_spots)
+        self._odom = self._input.odometry
         self._calibration = OdometryCalibrator()
-        self._wheels = None                      # raw wheel/IMU integrator, made on first use
-        self._pending: deque[LaserScan] = deque()
         self._graph = PoseGraph(cauchy_scale=c.loop_closure.cauchy_scale)
         self._keyframes: list[_Keyframe] = []
         self._scan_stamps: list[float] = []
@@ -101,47 +95,25 @@ class SlamPipeline:
         self._scan_odom: list[np.ndarray] = []   # odometry pose at each processed scan, for spot offsets
         self._refined = 0                         # keyframes before this one have been refined
         self._refinement_constraints = 0
-        self._last_scan_stamp = -np.inf
         self._version = 0
         self.counters = _Counters()
 
     # ------------------------------------------------------------------ input
     def add_odometry(self, stamp: float, pose, covariance=None, transition=None) -> None:
-        """odom2base (3,) at ``stamp``; covariance (3, 3) over x, y, theta or None.
-
-        ``transition`` (3, 3): an integrator's cumulative Jacobian, which makes
-        the increment covariance between two stamps exact (frontends.wheels).
-        """
-        latest = self._odom.latest_stamp
-        if latest is not None and stamp <= latest:
-            raise OutOfOrder(f"odometry stamp {stamp} is not after {latest}")
-        self._odom.add(stamp, pose, covariance, transition)
-        self.counters.odometry_received += 1
-        self._drain()
+        """odom2base (3,) at ``stamp``; see :meth:`graph.measurement_input.MeasurementInput.add_odometry`."""
+        self._input.add_odometry(stamp, pose, covariance, transition)
 
     def add_wheel_ticks(self, stamp: float, left_ticks: float, right_ticks: float) -> None:
         """Cumulative wheel encoder counts; integrated into odometry (seed 002 §3.1)."""
-        for out in self._wheel_odometry().add_wheels(stamp, left_ticks, right_ticks):
-            self.add_odometry(out.stamp, out.pose, out.covariance, out.transition)
+        self._input.add_wheel_ticks(stamp, left_ticks, right_ticks)
 
     def add_imu(self, stamp: float, yaw_rate: float) -> None:
         """IMU yaw rate, rad/s; its integral gives the heading change between wheel messages."""
-        for out in self._wheel_odometry().add_imu(stamp, yaw_rate):
-            self.add_odometry(out.stamp, out.pose, out.covariance, out.transition)
-
-    def _wheel_odometry(self):
-        if self._wheels is None:
-            self._wheels = WheelImuOdometry.from_config(self.config.wheels)
-        return self._wheels
+        self._input.add_imu(stamp, yaw_rate)
 
     def add_scan(self, scan: LaserScan) -> None:
         """A laser scan; processed once odometry covers its stamp."""
-        newest = self._pending[-1].stamp if self._pending else self._last_scan_stamp
-        if scan.stamp <= newest:
-            raise OutOfOrder(f"scan stamp {scan.stamp} is not after {newest}")
-        self._pending.append(scan)
-        self.counters.scans_received += 1
-        self._drain()
+        self._input.add_scan(scan)
 
     def add_spot(self, stamp: float, laser_id: str, u_px: float, v_px: float, range_m: float,
                  sigma_px: float | None = None, sigma_range_m: float | None = None) -> None:
@@ -155,30 +127,11 @@ class SlamPipeline:
         bisect.insort(self._pending_spots, (float(stamp), self.counters.spots_received, spot, sigma_px,
                                             sigma_range_m), key=lambda item: item[:2])
         self.counters.spots_received += 1
-        self._drain()
+        self._input.drain()
 
-    def _drain(self) -> None:
-        self._drain_scans()
+    def _drain_spots(self) -> None:
         if self._pending_spots and self._scan_stamps:
             self._process_spots()
-
-    def _drain_scans(self) -> None:
-        wait = self.config.max_odometry_wait_s
-        while self._pending:
-            scan = self._pending[0]
-            if self._odom.covers(scan.stamp):
-                self._pending.popleft()
-                self._process(scan, *self._odom.interpolate(scan.stamp))
-            elif self._pending[-1].stamp - scan.stamp >= wait:
-                # odometry is not coming for this stamp: hold the last known pose
-                self._pending.popleft()
-                self.counters.scans_without_odometry += 1
-                if len(self._odom):
-                    self._process(scan, *self._odom.interpolate(scan.stamp))
-                else:
-                    self._process(scan, np.zeros(3), None)
-            else:
-                break
 
     # ------------------------------------------------------------- processing
     def _process_spots(self) -> None:
@@ -213,7 +166,6 @@ class SlamPipeline:
             self.counters.timings_s["optimisation"] += time.perf_counter() - t0
 
     def _process(self, scan: LaserScan, odom: np.ndarray, odom_cov) -> None:
-        self._last_scan_stamp = scan.stamp
         self._scan_odom.append(np.asarray(odom, float))
         sm = self.config.scan_matching
         points_laser = scan.points(max_range_m=self.config.map.max_range_m)
@@ -421,11 +373,11 @@ class SlamPipeline:
         c = self.counters
         g = self._graph
         return {
-            "odometry_received": c.odometry_received,
-            "scans_received": c.scans_received,
+            "odometry_received": self._input.odometry_received,
+            "scans_received": self._input.scans_received,
             "scans_processed": c.scans_processed,
-            "scans_pending": len(self._pending),
-            "scans_without_odometry": c.scans_without_odometry,
+            "scans_pending": self._input.scans_pending,
+            "scans_without_odometry": self._input.scans_without_odometry,
             "keyframes": len(self._keyframes),
             "last_stamp": self._scan_stamps[-1] if self._scan_stamps else None,
             "scan_matching": dict(self._matcher.counters.__dict__),

@@ -1,0 +1,107 @@
+"""A session's input stage: odometry (poses, or raw wheels and IMU) and scans, in stamp order.
+
+Both pipelines (mapping and localisation) take measurements the same way: odometry poses
+go into an interpolating buffer (raw wheel ticks and yaw rates are integrated into poses
+first, frontends.wheels); a scan waits until the odometry covers its stamp, or until a
+scan ``max_odometry_wait_s`` newer has arrived -- then it goes on with the last known pose.
+Each scan ready is handed to ``process(scan, odom2base, uncertainty)``; ``after_drain()``, if
+given, runs after every drain (the mapping pipeline places camera spots there).
+"""
+from __future__ import annotations
+
+from collections import deque
+from typing import Callable
+
+import numpy as np
+
+from frontends.odometry import OdometryBuffer, PoseUncertainty
+from frontends.scan import LaserScan
+from frontends.wheels import WheelImuOdometry
+from graph.config import WheelConfig
+from graph.errors import OutOfOrder
+
+ScanProcessor = Callable[[LaserScan, np.ndarray, "PoseUncertainty | None"], None]
+
+
+class MeasurementInput:
+    """Orders odometry and scans and hands each scan on with the odometry at its stamp."""
+
+    def __init__(self, wheels: WheelConfig, max_odometry_wait_s: float, process: ScanProcessor,
+                 after_drain: Callable[[], None] | None = None):
+        self.odometry = OdometryBuffer()
+        self._wheel_config = wheels
+        self._wheels: WheelImuOdometry | None = None   # raw wheel/IMU integrator, made on first use
+        self._max_wait_s = max_odometry_wait_s
+        self._process = process
+        self._after_drain = after_drain
+        self._pending: deque[LaserScan] = deque()
+        self._last_scan_stamp = -np.inf
+        self.odometry_received = 0
+        self.scans_received = 0
+        self.scans_without_odometry = 0
+
+    @property
+    def scans_pending(self) -> int:
+        """Scans waiting for odometry covering their stamps."""
+        return len(self._pending)
+
+    def add_odometry(self, stamp: float, pose, covariance=None, transition=None) -> None:
+        """odom2base (3,) at ``stamp``; covariance (3, 3) over x, y, theta or None.
+
+        ``transition`` (3, 3): an integrator's cumulative Jacobian, which makes
+        the increment covariance between two stamps exact (frontends.wheels).
+        """
+        latest = self.odometry.latest_stamp
+        if latest is not None and stamp <= latest:
+            raise OutOfOrder(f"odometry stamp {stamp} is not after {latest}")
+        self.odometry.add(stamp, pose, covariance, transition)
+        self.odometry_received += 1
+        self.drain()
+
+    def add_wheel_ticks(self, stamp: float, left_ticks: float, right_ticks: float) -> None:
+        """Cumulative wheel encoder counts; integrated into odometry (seed 002 §3.1)."""
+        for out in self._wheel_odometry().add_wheels(stamp, left_ticks, right_ticks):
+            self.add_odometry(out.stamp, out.pose, out.covariance, out.transition)
+
+    def add_imu(self, stamp: float, yaw_rate: float) -> None:
+        """IMU yaw rate, rad/s; its integral gives the heading change between wheel messages."""
+        for out in self._wheel_odometry().add_imu(stamp, yaw_rate):
+            self.add_odometry(out.stamp, out.pose, out.covariance, out.transition)
+
+    def add_scan(self, scan: LaserScan) -> None:
+        """A laser scan; processed once odometry covers its stamp."""
+        newest = self._pending[-1].stamp if self._pending else self._last_scan_stamp
+        if scan.stamp <= newest:
+            raise OutOfOrder(f"scan stamp {scan.stamp} is not after {newest}")
+        self._pending.append(scan)
+        self.scans_received += 1
+        self.drain()
+
+    def drain(self) -> None:
+        """Hand on every scan that is ready."""
+        while self._pending:
+            scan = self._pending[0]
+            if self.odometry.covers(scan.stamp):
+                self._pending.popleft()
+                self._hand_on(scan, *self.odometry.interpolate(scan.stamp))
+            elif self._pending[-1].stamp - scan.stamp >= self._max_wait_s:
+                # odometry is not coming for this stamp: hold the last known pose
+                self._pending.popleft()
+                self.scans_without_odometry += 1
+                if len(self.odometry):
+                    self._hand_on(scan, *self.odometry.interpolate(scan.stamp))
+                else:
+                    self._hand_on(scan, np.zeros(3), None)
+            else:
+                break
+        if self._after_drain is not None:
+            self._after_drain()
+
+    def _hand_on(self, scan: LaserScan, odom: np.ndarray, uncertainty: PoseUncertainty | None) -> None:
+        self._last_scan_stamp = scan.stamp
+        self._process(scan, odom, uncertainty)
+
+    def _wheel_odometry(self) -> WheelImuOdometry:
+        if self._wheels is None:
+            self._wheels = WheelImuOdometry.from_config(self._wheel_config)
+        return self._wheels
