@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from clients.bench_slam import check_shared_dir, load_log, make_noisy_case, referee_scorer
+from clients.bench_slam import check_shared_dir, feed_log, load_log, make_noisy_case, referee_scorer
 
 DEFAULT_OUT = Path("/tmp/cairn-bench-localise")
 
@@ -36,7 +36,6 @@ def localise_in_process(carmen, map_pgm: bytes, map_yaml: str, est_path: Path,
                         config: dict[str, Any] | None = None) -> dict[str, Any]:
     """Replay ``carmen`` through a localisation pipeline in the given map; returns its status and wall time."""
     # Imported here: gtsam and the map modules load only for this command
-    from frontends.scan import LaserScan
     from graph.config import SessionConfig
     from graph.exports import write_tum_trajectory
     from graph.localisation import LocalisationPipeline
@@ -51,10 +50,7 @@ def localise_in_process(carmen, map_pgm: bytes, map_yaml: str, est_path: Path,
     lmap = LocalisationMap(grid, occupied_threshold=session_config.localisation.occupied_threshold)
     t0 = time.perf_counter()
     pipeline = LocalisationPipeline(session_config, lmap)
-    for s in carmen:
-        pipeline.add_odometry(s.stamp, s.odom)
-        pipeline.add_scan(LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
-                                    range_min=carmen.range_min_m, range_max=carmen.max_range_m, ranges=s.ranges))
+    feed_log(pipeline, carmen)
     snap = pipeline.snapshot()
     wall_s = time.perf_counter() - t0
     write_tum_trajectory(est_path, snap.stamps, snap.poses)
@@ -106,16 +102,12 @@ def bench_localise(shared: str | Path | None = None, building: str = "intel", le
 
 def _mapping_snapshot(carmen, est_path: Path, config: dict[str, Any] | None = None):
     """Replay through a SlamPipeline like ``cairn bench slam``, settle it as a flush would, keep its snapshot."""
-    from frontends.scan import LaserScan
     from graph.config import SessionConfig
     from graph.exports import write_tum_trajectory
     from graph.pipeline import SlamPipeline
 
     pipeline = SlamPipeline(SessionConfig.model_validate(config or {}))
-    for s in carmen:
-        pipeline.add_odometry(s.stamp, s.odom)
-        pipeline.add_scan(LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
-                                    range_min=carmen.range_min_m, range_max=carmen.max_range_m, ranges=s.ranges))
+    feed_log(pipeline, carmen)
     pipeline.settle()
     snap = pipeline.snapshot()
     write_tum_trajectory(est_path, snap.stamps, snap.poses)

@@ -182,10 +182,19 @@ def load_log(log_path: Path, max_scans: int | None = None) -> CarmenLog:
     return carmen.head(max_scans) if max_scans is not None else carmen
 
 
+def feed_log(pipeline, carmen: CarmenLog) -> None:
+    """Feed a log to a pipeline (mapping or localisation): per record its odometry, then its scan."""
+    from frontends.scan import LaserScan
+
+    for s in carmen:
+        pipeline.add_odometry(s.stamp, s.odom)
+        pipeline.add_scan(LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
+                                    range_min=carmen.range_min_m, range_max=carmen.max_range_m, ranges=s.ranges))
+
+
 def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, Any] | None = None) -> SlamRun:
     """Feed the log to a fresh pipeline (odometry, then the scan, per record); write the estimate."""
     # Imported here: gtsam loads only for this command
-    from frontends.scan import LaserScan
     from graph.config import SessionConfig
     from graph.exports import write_tum_trajectory
     from graph.pipeline import SlamPipeline
@@ -193,10 +202,7 @@ def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, An
     session_config = SessionConfig.model_validate(dict(config or {}))
     t0 = time.perf_counter()
     pipeline = SlamPipeline(session_config)
-    for s in carmen:
-        pipeline.add_odometry(s.stamp, s.odom)
-        pipeline.add_scan(LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
-                                    range_min=carmen.range_min_m, range_max=carmen.max_range_m, ranges=s.ranges))
+    feed_log(pipeline, carmen)
     snapshot = pipeline.snapshot()
     wall_s = time.perf_counter() - t0
     write_tum_trajectory(est_path, snapshot.stamps, snapshot.poses)
