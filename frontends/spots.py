@@ -31,6 +31,7 @@ class SpotError(FrontendError):
     def __init__(self, field_name: str, message: str):
         super().__init__(f"{field_name}: {message}")
         self.field = field_name
+        self.reason = message
 
 
 class UnknownLaser(SpotError):

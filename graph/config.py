@@ -249,23 +249,17 @@ class SpotConfig(_Strict):
                 try:
                     cameras[cid] = cam.build()
                 except SpotError as exc:
-                    raise SpotError(f"cameras.{cid}.{exc.field}", _message(exc)) from None
+                    raise SpotError(f"cameras.{cid}.{exc.field}", exc.reason) from None
             lasers = {}
             for lid, laser in self.lasers.items():
                 try:
                     lasers[lid] = SpotLaser(laser.position_m, laser.elevation_m, laser.phi_rad, laser.beta_rad,
                                             laser.camera_id)
                 except SpotError as exc:
-                    raise SpotError(f"lasers.{lid}.{exc.field}", _message(exc)) from None
+                    raise SpotError(f"lasers.{lid}.{exc.field}", exc.reason) from None
             return SpotRig(cameras, lasers)
         except SpotError as exc:
             raise ValueError(str(exc)) from None
-
-
-def _message(exc: SpotError) -> str:
-    """A SpotError's text without its leading field name."""
-    text = str(exc)
-    return text[len(exc.field) + 2:] if text.startswith(f"{exc.field}: ") else text
 
 
 class LocalisationMatcher(str, Enum):

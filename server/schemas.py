@@ -252,9 +252,7 @@ def spot_errors(batch: BatchIn, rig: SpotRig) -> list[FieldError]:
         try:
             SpotMeasurement(spot.laser_id, spot.u, spot.v, spot.range).check(rig)
         except SpotError as exc:
-            name = _SPOT_FIELDS.get(exc.field, exc.field)
-            reason = str(exc)[len(exc.field) + 2:] if str(exc).startswith(f"{exc.field}: ") else str(exc)
-            errors.append(FieldError(f"spots[{k}].{name}", reason))
+            errors.append(FieldError(f"spots[{k}].{_SPOT_FIELDS.get(exc.field, exc.field)}", exc.reason))
     return errors
 
 
