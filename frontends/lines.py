@@ -184,9 +184,14 @@ def line_covariance(points: np.ndarray, rho: float, alpha: float, range_sigma_m:
     s = pts @ t
     beams = pts / np.maximum(np.hypot(pts[:, 0], pts[:, 1]), 1e-12)[:, None]
     var_e = (range_sigma_m * (beams @ n)) ** 2
-    a = np.column_stack([np.ones_like(s), -s])
-    info_inv = np.linalg.pinv(a.T @ a)
-    return info_inv @ ((a * var_e[:, None]).T @ a) @ info_inv
+    # AᵀA and Σ σ_i² a_i a_iᵀ for rows a_i = (1, -s_i), summed directly
+    m, s1, s2 = float(s.size), float(s.sum()), float(s @ s)
+    ata = np.array([[m, -s1], [-s1, s2]])
+    det = m * s2 - s1 * s1
+    info_inv = (np.array([[s2, s1], [s1, m]]) / det if det > 1e-12 * max(m * s2, 1e-300)
+                else np.linalg.pinv(ata))
+    v0, v1, v2 = float(var_e.sum()), float(var_e @ s), float(var_e @ (s * s))
+    return info_inv @ np.array([[v0, -v1], [-v1, v2]]) @ info_inv
 
 
 def segment_from_points(points: np.ndarray, params: ExtractionParams = ExtractionParams()) -> LineSegment:
@@ -367,9 +372,13 @@ def _collinear(a: LineSegment, b: LineSegment, params: ExtractionParams) -> bool
         d_alpha = float(wrap_angle(d_alpha + math.pi))
         d_rho = a.rho + b.rho
         b_cov = b_cov * np.array([[1.0, -1.0], [-1.0, 1.0]])
-    cov = a.covariance + b_cov + np.diag([params.merge_rho_m ** 2, params.merge_alpha_rad ** 2])
-    diff = np.array([d_rho, d_alpha])
-    if float(diff @ np.linalg.solve(cov, diff)) > _CHI2_2DOF_99:
+    # Mahalanobis distance of (d_rho, d_alpha) under the summed 2x2 covariance, in closed form
+    # (called for every pair of pieces of every scan: numpy's solve costs more than the sum)
+    c_rr = float(a.covariance[0, 0] + b_cov[0, 0]) + params.merge_rho_m ** 2
+    c_ra = float(a.covariance[0, 1] + b_cov[0, 1])
+    c_aa = float(a.covariance[1, 1] + b_cov[1, 1]) + params.merge_alpha_rad ** 2
+    det = c_rr * c_aa - c_ra * c_ra
+    if (c_aa * d_rho * d_rho - 2.0 * c_ra * d_rho * d_alpha + c_rr * d_alpha * d_alpha) > _CHI2_2DOF_99 * det:
         return False
     # Gap between the two extents measured along a's line
     t = a.direction
