@@ -186,10 +186,9 @@ def line_covariance(points: np.ndarray, rho: float, alpha: float, range_sigma_m:
     var_e = (range_sigma_m * (beams @ n)) ** 2
     # AᵀA and Σ σ_i² a_i a_iᵀ for rows a_i = (1, -s_i), summed directly
     m, s1, s2 = float(s.size), float(s.sum()), float(s @ s)
-    ata = np.array([[m, -s1], [-s1, s2]])
     det = m * s2 - s1 * s1
     info_inv = (np.array([[s2, s1], [s1, m]]) / det if det > 1e-12 * max(m * s2, 1e-300)
-                else np.linalg.pinv(ata))
+                else np.linalg.pinv(np.array([[m, -s1], [-s1, s2]])))
     v0, v1, v2 = float(var_e.sum()), float(var_e @ s), float(var_e @ (s * s))
     return info_inv @ np.array([[v0, -v1], [-v1, v2]]) @ info_inv
 
