@@ -82,7 +82,7 @@ class RunResult:
     wall_s: float
     scores: dict[str, float]
     loops: dict[str, int]
-    split_s: dict[str, float]    # scan_matching, loop_search, optimisation, other
+    split_s: dict[str, float]    # scan_matching, loop_search, optimisation, refinement, other
 
     @property
     def scans_per_s(self) -> float:
@@ -193,7 +193,8 @@ def feed_log(pipeline, carmen: CarmenLog) -> None:
 
 
 def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, Any] | None = None) -> SlamRun:
-    """Feed the log to a fresh pipeline (odometry, then the scan, per record); write the estimate."""
+    """Feed the log to a fresh pipeline (odometry, then the scan, per record), settle it as the
+    server does once the session is idle (map refinement, when configured); write the estimate."""
     # Imported here: gtsam loads only for this command
     from graph.config import SessionConfig
     from graph.exports import write_tum_trajectory
@@ -203,6 +204,7 @@ def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, An
     t0 = time.perf_counter()
     pipeline = SlamPipeline(session_config)
     feed_log(pipeline, carmen)
+    pipeline.settle()
     snapshot = pipeline.snapshot()
     wall_s = time.perf_counter() - t0
     write_tum_trajectory(est_path, snapshot.stamps, snapshot.poses)
@@ -237,9 +239,11 @@ def _replay(job: _Job) -> SlamRun:
 
 
 def time_split(status: Mapping[str, Any], wall_s: float) -> dict[str, float]:
-    """Wall time (s) by stage from the pipeline's ``timings_s``; "other" is what they leave."""
+    """Wall time (s) by stage from the pipeline's ``timings_s`` (refinement: at settle time, when
+    configured); "other" is what they leave."""
     timings = status.get("timings_s") or {}
-    split = {k: round(float(timings.get(k, 0.0)), 3) for k in ("scan_matching", "loop_search", "optimisation")}
+    split = {k: round(float(timings.get(k, 0.0)), 3)
+             for k in ("scan_matching", "loop_search", "optimisation", "refinement")}
     split["other"] = round(max(wall_s - sum(split.values()), 0.0), 3)
     return split
 
@@ -330,13 +334,13 @@ def _mean(values) -> float | None:
 
 
 _ROW = ("{building:<8} {level:<7} {seed:>4} {scans:>5} {wall:>7} {rate:>7} {ate:>8} {rpe_t:>7} {rpe_r:>7} "
-        "{final:>7} {loops:>7} {match:>7} {loop:>7} {opt:>7} {other:>7}")
+        "{final:>7} {loops:>7} {match:>7} {loop:>7} {opt:>7} {refine:>8} {other:>7}")
 
 
 def table_header() -> str:
     head = _ROW.format(building="building", level="level", seed="seed", scans="scans", wall="wall s",
                        rate="scans/s", ate="ate_rmse", rpe_t="rpe1_t", rpe_r="rpe1_r", final="final_t",
-                       loops="loops", match="match s", loop="loop s", opt="optim s", other="other s")
+                       loops="loops", match="match s", loop="loop s", opt="optim s", refine="refine s", other="other s")
     return head + "\n" + "-" * len(head)
 
 
@@ -347,7 +351,7 @@ def table_row(r: RunResult) -> str:
                        rpe_t=_fig(s.get("rpe1_t"), 4), rpe_r=_fig(s.get("rpe1_r"), 3),
                        final=_fig(s.get("final_t"), 3), loops=f"{r.loops['accepted']}/{r.loops['rejected']}",
                        match=f"{t['scan_matching']:.2f}", loop=f"{t['loop_search']:.2f}",
-                       opt=f"{t['optimisation']:.2f}", other=f"{t['other']:.2f}")
+                       opt=f"{t['optimisation']:.2f}", refine=f"{t['refinement']:.2f}", other=f"{t['other']:.2f}")
 
 
 def format_summary(summary: Sequence[Mapping[str, Any]]) -> str:

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.bench_slam import (BenchCase, evaluate_scorer, format_summary, referee_scorer, report_dict,
-                                run_bench, table_header, table_row)
+from clients.bench_slam import (BenchCase, evaluate_scorer, format_summary, load_log, referee_scorer,
+                                replay_in_process, report_dict, run_bench, table_header, table_row)
 from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
 from clients.cli import main
 from clients.sim import l_shaped_floor, simulate_run
@@ -58,7 +58,8 @@ def test_runner_table_and_json_on_simulated_runs(tmp_path):
         # scan matching on clean simulated walls: centimetres, against odometry's decimetres
         assert scores["ate_rmse"] < 0.25 * odometry_ate, (scores["ate_rmse"], odometry_ate)
         split = run["time_split_s"]
-        assert set(split) == {"scan_matching", "loop_search", "optimisation", "other"}
+        assert set(split) == {"scan_matching", "loop_search", "optimisation", "refinement", "other"}
+        assert split["refinement"] == 0.0                   # off by default
         assert sum(split.values()) == pytest.approx(run["wall_s"], abs=0.01)
         assert run["scans_per_s"] == pytest.approx(run["scans"] / run["wall_s"], rel=0.01)
         assert {"accepted", "rejected"} <= run["loop_closures"].keys()
@@ -77,6 +78,18 @@ def test_parallel_runs_give_the_same_estimates(tmp_path):
     for a, b in zip(serial, parallel):
         assert a.case == b.case and a.scans == b.scans == 40
         assert a.scores == b.scores   # the pipeline is deterministic
+
+
+def test_in_process_runs_settle_like_the_server(tmp_path):
+    # The server settles an idle session (map refinement, when configured); the bench must too,
+    # or a refinement config would be scored without its refinement
+    case, _ = sim_case(tmp_path, seed=6, n_scans=120)
+    config = {"refinement": {"enabled": True, "radius_m": 5.0, "min_neighbours": 1}}
+    (run,) = run_bench([case], tmp_path / "out", evaluate_scorer, config=config)
+    run_status = replay_in_process(load_log(case.log_path), tmp_path / "again.tum", config).status
+    assert run_status["refinement"]["keyframes_refined"] == run_status["keyframes"] > 0
+    assert run.split_s["refinement"] > 0                    # its time is its own, not hidden in "other"
+    assert sum(run.split_s.values()) == pytest.approx(run.wall_s, abs=0.01)
 
 
 def test_replay_through_a_running_server(live_server, tmp_path):
