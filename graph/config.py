@@ -121,6 +121,9 @@ class LoopClosure(_Strict):
         2.0, ge=1, description="drift along a chain is partly systematic (wheel scale): widen its random-walk sigma")
     min_conditioning: float = Field(
         0.1, ge=0, le=1, description="wide searches need maps that constrain both axes (not a bare corridor)")
+    corridor_loops: bool = Field(
+        True, description="a match that leaves the direction of a corridor free still closes the loop across it "
+                          "and in heading (its along-track part dropped); off: such matches are refused")
     wide_search_every: int = Field(3, ge=1, description="keyframes between two wide (> 1.5 m) searches")
     confirm_m: float = Field(0.5, gt=0, description="a loop moving the estimate more than this waits for a second one")
     confirm_rad: float = Field(0.09, gt=0)

@@ -8,6 +8,12 @@ point-to-line ICP with seed 003's recovery. A verified match that agrees
 with the estimate (Mahalanobis gate) is added at once with a Cauchy kernel;
 one that does not waits until a second loop confirms it (the cycle through
 both closes), so a single wrong match cannot bend the map.
+
+A match in a corridor pins the corridor's cross-track position and heading but
+not where along it the scan sits. Such a loop keeps what it knows: its
+along-track information is marginalised out and its along-track offset is the
+estimate's, so a slide along the walls can neither pull the map nor fail the
+gates (``loop_closure.corridor_loops``; off, corridor matches are refused).
 """
 from __future__ import annotations
 
@@ -22,8 +28,11 @@ from frontends.icp import IcpParams, IcpResult, match, recover_from_local_minimu
 from frontends.pose2d import between, compose, invert, wrap_angle
 from frontends.submap import OrientedScan, assemble_reference
 from graph.config import LoopClosure
+from graph.local_matching import inverse_psd
 
 log = logging.getLogger(__name__)
+
+CORRIDOR_ALONG_SIGMA_M = 100.0   # a corridor loop's along-track sigma: no information
 
 
 @dataclass(frozen=True)
@@ -35,6 +44,7 @@ class LoopMatch:
     guess: np.ndarray         # (3,) what the estimate said before
     icp: IcpResult
     in_gate: bool = True      # the correction is within the estimate's uncertainty
+    corridor: bool = False    # cross-track and heading only: the along-track offset is the guess's
 
 
 @dataclass
@@ -45,6 +55,7 @@ class LoopCounters:
     rejected: int = 0
     ill_conditioned: int = 0
     pending: int = 0
+    corridor: int = 0         # verified matches kept without their along-track part
 
 
 class LoopCloser:
@@ -160,11 +171,20 @@ class LoopCloser:
             self.counters.rejected += 1
             return None
         self.counters.verified += 1
-        cov = res.covariance * self.inflation
-        return LoopMatch(j, k, res.pose, cov, guess, res)
+        if self._is_corridor(res, wide):
+            self.counters.corridor += 1
+            measurement, information = without_along_track(res.pose, res.information, guess)
+            return LoopMatch(j, k, measurement, inverse_psd(information) * self.inflation, guess, res, corridor=True)
+        return LoopMatch(j, k, res.pose, res.covariance * self.inflation, guess, res)
+
+    def _is_corridor(self, res: IcpResult, wide: bool) -> bool:
+        """The match leaves a direction of travel free: degenerate, or too ill-conditioned for a wide search."""
+        return res.degenerate or (wide and _conditioning(res.information[:2, :2]) < self.cfg.min_conditioning)
 
     def _refine(self, source, reference, start, wide: bool) -> IcpResult | None:
-        """ICP (with seed 003's recovery) from ``start``; None unless the match passes the quality gates."""
+        """ICP (with seed 003's recovery) from ``start``; None unless the match passes the quality gates.
+
+        A corridor match passes only if corridor loops are on (see :func:`without_along_track`)."""
         cfg = self.cfg
         try:
             res = match(source, reference, start, self.icp)
@@ -175,8 +195,8 @@ class LoopCloser:
             self.last_reason = f"icp: {exc}"
             return None
         cond = _conditioning(res.information[:2, :2])
-        if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate
-                or (wide and cond < cfg.min_conditioning)):
+        if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m
+                or (self._is_corridor(res, wide) and not cfg.corridor_loops)):
             self.last_reason = f"icp inliers {res.inlier_ratio:.2f} rmse {res.rmse_m:.3f} cond {cond:.3f}"
             return None
         return res
@@ -252,6 +272,32 @@ class LoopCloser:
         self._last = loops[-1]
         self.counters.pending = len(self._pending)
         return loops
+
+
+def without_along_track(pose: np.ndarray, information: np.ndarray, guess: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """A corridor match as a constraint on cross-track position and heading only.
+
+    pose, guess (3,) k in j's frame: the match and the estimate; information (3, 3) the
+    match's, over (x, y, θ). The along-track axis u is the weakest direction of the
+    translation information. Its coordinate is marginalised out (Schur complement, so
+    what remains is what the match knows whatever u is) and given a variance of
+    CORRIDOR_ALONG_SIGMA_M², i.e. no say; the measurement takes the guess's u coordinate.
+    Returns (measurement (3,), information (3, 3)).
+    """
+    info = 0.5 * (information + information.T)
+    _, evecs = np.linalg.eigh(info[:2, :2])
+    basis = np.zeros((3, 3))                      # columns: along-track, cross-track, heading
+    basis[:2, 0], basis[:2, 1], basis[2, 2] = evecs[:, 0], evecs[:, 1], 1.0
+    b = basis.T @ info @ basis
+    a, cross = max(b[0, 0], 1e-12), b[1:, 0].copy()
+    kept = np.zeros((3, 3))
+    kept[1:, 1:] = b[1:, 1:] - np.outer(cross, cross) / a
+    kept[0, 0] = 1.0 / CORRIDOR_ALONG_SIGMA_M ** 2
+    along = evecs[:, 0]
+    measurement = np.asarray(pose, float).copy()
+    measurement[:2] -= along * float(along @ (measurement[:2] - np.asarray(guess, float)[:2]))
+    return measurement, basis @ kept @ basis.T
 
 
 def _conditioning(scatter: np.ndarray) -> float:

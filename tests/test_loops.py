@@ -11,7 +11,7 @@ from frontends.icp import IcpParams
 from frontends.pose2d import between, compose, invert, wrap_angle
 from frontends.submap import OrientedScan, orient_scan
 from graph.config import LoopClosure
-from graph.loops import LoopCloser
+from graph.loops import CORRIDOR_ALONG_SIGMA_M, LoopCloser
 from worlds import ROOM_LASER, ROOM_WALLS
 
 LAP_M = 16.0                        # the square room's route: a 4 m square
@@ -241,3 +241,60 @@ def test_loops_that_disagree_are_not_accepted(laps):
     accepted = lc.gate(m3, est, drift)
     assert [(m.j, m.k) for m in accepted] == [(m1.j, k1), (m3.j, k3)]
     assert (lc.counters.accepted, lc.counters.pending) == (2, 1)
+
+
+# Corridors
+
+CORRIDOR_WALLS = np.array([[-40.0, -1.0, 40.0, -1.0], [-40.0, 1.0, 40.0, 1.0]])   # 2 m wide, ends out of range
+DRIFT_CORRIDOR = np.array([2e-5, 1e-7])   # the estimate is trusted to a few decimetres: ICP from it
+
+
+@pytest.fixture(scope="module")
+def corridor() -> Keyframes:
+    """Two passes east along a bare corridor, 30 m of path between them (driven elsewhere)."""
+    one = np.column_stack([np.arange(-8.0, 8.0, 0.25), np.zeros(64), np.zeros(64)])
+    poses = np.vstack([one, one])
+    path_m = np.concatenate([0.25 * np.arange(64), 46.0 + 0.25 * np.arange(64)])
+    rng = np.random.default_rng(1)
+    scans = []
+    for pose in poses:
+        scan = simulate_scan(CORRIDOR_WALLS, pose, 0.0, rng, max_range_m=8.0)
+        scans.append(oriented(scan.points(), scan.angle_increment))
+    return Keyframes(poses, path_m, scans)
+
+
+def corridor_loop(corridor: Keyframes, **loop_options):
+    """Verify the second pass's keyframe at x = 0 from an estimate 0.2 m along, 0.1 m across and 1.5° off."""
+    k = 64 + 32
+    est = corridor.poses.copy()
+    est[k] = compose(corridor.poses[k], np.array([0.2, 0.1, np.radians(1.5)]))
+    drift = corridor.drift_var(DRIFT_CORRIDOR)
+    lc = closer(**loop_options)
+    j = lc.propose(k, est, corridor.path_m, drift)
+    assert j is not None and j < 64
+    return lc, lc.verify(j, k, est, corridor.poses, drift, corridor.scans, corridor.scans[k].points)
+
+
+def test_a_corridor_loop_corrects_across_and_in_heading_but_not_along(corridor):
+    lc, m = corridor_loop(corridor)
+    assert m is not None and m.corridor, lc.last_reason
+    assert lc.counters.corridor == 1
+    truth = between(corridor.poses[m.j], corridor.poses[m.k])
+    # Across (y) and in heading the match found the truth; along (x) it kept the estimate's guess
+    assert abs(m.measurement[1] - truth[1]) < 0.02
+    assert abs(np.degrees(wrap_angle(m.measurement[2] - truth[2]))) < 0.3
+    assert m.measurement[0] == pytest.approx(m.guess[0], abs=0.005)
+    assert abs(m.guess[0] - truth[0]) > 0.15
+    # ... and says so: no information along the corridor, centimetres across it
+    evals, evecs = np.linalg.eigh(m.covariance)
+    assert np.sqrt(evals[-1]) > CORRIDOR_ALONG_SIGMA_M and abs(evecs[0, -1]) > 0.999   # along x
+    cross_sigma = np.sqrt(m.covariance[1, 1] - m.covariance[0, 1] ** 2 / m.covariance[0, 0])  # y, x given
+    assert cross_sigma < 0.05 and np.sqrt(evals[1]) < 0.05
+    # The gate judges it on what it measured: the 0.2 m along-track offset is not a "large correction"
+    assert lc.gate(m, corridor.poses, corridor.drift_var(DRIFT_CORRIDOR)) == [m]
+
+
+def test_corridor_loops_can_be_switched_off(corridor):
+    lc, m = corridor_loop(corridor, corridor_loops=False)
+    assert m is None and "cond" in lc.last_reason
+    assert (lc.counters.rejected, lc.counters.corridor) == (1, 0)
