@@ -67,11 +67,14 @@ def replay(log_path: str | Path, url: str, session: str | None = None,
 
 
 def evaluate(ref_path: str | Path, est_paths: Sequence[str | Path], align: bool = True,
-             plot_path: str | Path | None = None) -> tuple[dict[str, Any], str]:
+             plot_path: str | Path | None = None, scans_path: str | Path | None = None,
+             warn: Callable[[str], None] = lambda msg: None) -> tuple[dict[str, Any], str]:
     """Score one or two TUM estimates against a TUM reference; returns (JSON object, table text).
 
     With two estimates, their APE and AAE distributions are compared by the KS two-sample test.
     ``align=False`` anchors each estimate at its first pose instead of the best SE(2) fit.
+    ``scans_path``: the CARMEN log the trajectories are of; adds each trajectory's map
+    consistency, reference included (:mod:`clients.consistency`: no ground truth needed).
     """
     # Imported here: scipy and the evaluation code load only for this command
     from clients import evaluate as ev
@@ -94,8 +97,51 @@ def evaluate(ref_path: str | Path, est_paths: Sequence[str | Path], align: bool 
         plot_evaluation(plot_path, ref_poses, evaluations, t0_s=float(ref_stamps[0]),
                         title=f"reference {Path(ref_path).name}")
     ref_name = str(ref_path)
-    return (ev.report_dict(ref_name, len(ref_stamps), evaluations, comparison),
-            ev.format_report(ref_name, len(ref_stamps), evaluations, comparison))
+    report = ev.report_dict(ref_name, len(ref_stamps), evaluations, comparison)
+    table = ev.format_report(ref_name, len(ref_stamps), evaluations, comparison)
+    if scans_path is not None:
+        named = [(Path(ref_path).name + " (reference)", ref_path), *zip([e.name for e in evaluations], est_paths)]
+        rows = consistency_of(scans_path, named, warn)
+        report["consistency"] = {"scans": str(scans_path), "trajectories": rows}
+        table += "\n\n" + format_consistency(scans_path, rows)
+    return report, table
+
+
+def consistency_of(scans_path: str | Path, named_paths, warn: Callable[[str], None]) -> list[dict[str, Any]]:
+    """Map consistency of each (name, TUM path) trajectory of the log's scans."""
+    from clients import evaluate as ev
+    from clients.consistency import trajectory_consistency
+
+    carmen = read_carmen_log(scans_path)
+    if not len(carmen):
+        raise UsageError(f"--scans {scans_path}: no FLASER scans in the log")
+    if not carmen.stamps_increasing:   # as noisy_odometry.py and cairn replay do
+        warn(f"{scans_path}: stamps are not strictly increasing; reading them as t0 + i s")
+        carmen = carmen.with_steady_clock()
+    rows = []
+    for name, path in named_paths:
+        stamps, poses = ev.read_trajectory(path)
+        rows.append({"name": name, **trajectory_consistency(stamps, poses, carmen).as_dict()})
+    return rows
+
+
+def format_consistency(scans_path: str | Path, rows: Sequence[dict[str, Any]]) -> str:
+    """The consistency rows as a table, distances in cm."""
+    def cm(v):
+        return "-" if v is None else f"{100 * v:.2f}"
+
+    name_w = max(len("trajectory"), *(len(r["name"]) for r in rows))
+    from clients.consistency import MIN_PATH_M, RADIUS_M
+
+    lines = [f"map consistency: each return of {Path(scans_path).name} against the nearest return of another "
+             f"pass (> {MIN_PATH_M:g} m along the path, within {RADIUS_M:g} m); smaller is more consistent",
+             f"{'trajectory'.ljust(name_w)}  {'scans':>5}  {'compared':>15}  {'mean cm':>7}  {'median cm':>9}  "
+             f"{'p90 cm':>6}"]
+    for r in rows:
+        share = f"{r['compared']}/{r['returns']}"
+        lines.append(f"{r['name'].ljust(name_w)}  {r['scans']:>5}  {share:>15}  {cm(r['mean_m']):>7}  "
+                     f"{cm(r['median_m']):>9}  {cm(r['p90_m']):>6}")
+    return "\n".join(lines)
 
 
 def default_session_name(log_path: str | Path) -> str:
@@ -146,7 +192,11 @@ def _replay_command(args: argparse.Namespace) -> int:
 
 
 def _evaluate_command(args: argparse.Namespace) -> int:
-    report, table = evaluate(args.reference, args.estimates, align=not args.no_align, plot_path=args.plot)
+    def warn(msg: str) -> None:
+        print(f"cairn evaluate: {msg}", file=sys.stderr)
+
+    report, table = evaluate(args.reference, args.estimates, align=not args.no_align, plot_path=args.plot,
+                             scans_path=args.scans, warn=warn)
     print(json.dumps(report) if args.json else table)
     if args.plot and not args.json:
         print(f"\nplot: {args.plot}")
@@ -366,6 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="anchor each estimate at its first pose instead of the best SE(2) alignment")
     p.add_argument("--plot", default=None, metavar="OUT.png",
                    help="draw trajectories, APE and AAE over time (needs the 'plot' extra: matplotlib)")
+    p.add_argument("--scans", default=None, metavar="LOG",
+                   help="the CARMEN log the trajectories are of: also report each one's map consistency "
+                        "(walls seen on different passes, how far apart; needs no reference)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(run=_evaluate_command)
 
