@@ -44,7 +44,11 @@ def assemble_reference(anchor2scans: np.ndarray, scans: list[OrientedScan], voxe
         pts.append(transform_points(pose, sc.points))
         nrm.append(sc.normals @ np.array([[c, s], [-s, c]]))
         pla.append(sc.planar)
-    points, normals, planar = np.vstack(pts), np.vstack(nrm), np.concatenate(pla)
+    return merged_reference(np.vstack(pts), np.vstack(nrm), np.concatenate(pla), voxel_m)
+
+
+def merged_reference(points: np.ndarray, normals: np.ndarray, planar: np.ndarray, voxel_m: float) -> ReferenceCloud:
+    """One reference cloud from oriented points already in one frame, thinned to a voxel each."""
     # prefer line-like points when thinning: sort them first, so they win their voxel
     order = np.argsort(~planar, kind="stable")
     points, normals, planar = points[order], normals[order], planar[order]

@@ -17,9 +17,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from frontends.errors import DegenerateMatch
-from frontends.icp import IcpParams, match
-from frontends.pose2d import between, wrap_angle
-from frontends.submap import OrientedScan, assemble_reference
+from frontends.icp import IcpParams, ReferenceCloud, match
+from frontends.pose2d import between, rotation, wrap_angle
+from frontends.submap import OrientedScan, merged_reference
 from graph.config import MapRefinement
 
 
@@ -40,29 +40,53 @@ def refinement_constraints(poses: np.ndarray, scans: list[OrientedScan], keyfram
 
     poses (n, 3) optimised keyframe poses, map frame; scans: each keyframe's points with
     normals, base frame. The local map of k is every keyframe within ``radius_m`` of it and
-    more than ``min_gap_keyframes`` away along the path, in the frame of the nearest one (j).
+    more than ``min_gap_keyframes`` away along the path; each constraint is k's pose in the
+    nearest of them (j). The scans are placed in the map frame once and matched there: the
+    same residuals as in j's frame, so the pose and its covariance only change frames.
     """
     poses = np.asarray(poses, float)
     tree = cKDTree(poses[:, :2])
+    placed = _ScansInMap(poses, scans)
     out = []
     for k in keyframes:
         near = [i for i in tree.query_ball_point(poses[k, :2], cfg.radius_m) if abs(i - k) > cfg.min_gap_keyframes]
         if len(near) < cfg.min_neighbours:
             continue
         j = min(near, key=lambda i: float(np.hypot(*(poses[i, :2] - poses[k, :2]))))
-        rel = np.array([between(poses[j], poses[i]) for i in near])
-        reference = assemble_reference(rel, [scans[i] for i in near], cfg.voxel_m)
-        guess = between(poses[j], poses[k])
         try:
-            res = match(scans[k].points, reference, guess, icp)
+            res = match(scans[k].points, placed.reference(near, cfg.voxel_m), poses[k], icp)
         except DegenerateMatch:
             continue
-        moved = res.pose - guess
+        moved = res.pose - poses[k]
         ev = np.linalg.eigvalsh(0.5 * (res.information[:2, :2] + res.information[:2, :2].T))
         if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate
                 or np.hypot(moved[0], moved[1]) > cfg.max_correction_m
                 or abs(wrap_angle(moved[2])) > cfg.max_correction_rad
                 or ev[0] < cfg.min_conditioning * ev[-1]):
             continue
-        out.append(RefinementConstraint(j, k, res.pose, res.covariance * covariance_inflation))
+        # Map frame -> j's frame: x_j = R_jᵀ (x - t_j), θ_j = θ - θ_j; linear, so the covariance rotates
+        to_j = np.eye(3)
+        to_j[:2, :2] = rotation(poses[j, 2]).T
+        out.append(RefinementConstraint(j, k, between(poses[j], res.pose),
+                                        to_j @ res.covariance @ to_j.T * covariance_inflation))
     return out
+
+
+class _ScansInMap:
+    """Every keyframe's oriented points in the map frame, concatenated, for local maps cut from them."""
+
+    def __init__(self, poses: np.ndarray, scans: list[OrientedScan]):
+        sizes = np.array([sc.size for sc in scans])
+        self._starts = np.concatenate([[0], np.cumsum(sizes)])
+        owner = np.repeat(np.arange(len(scans)), sizes)
+        c, s = np.cos(poses[owner, 2]), np.sin(poses[owner, 2])
+        pts = np.vstack([sc.points for sc in scans])
+        nrm = np.vstack([sc.normals for sc in scans])
+        self.points = np.column_stack([poses[owner, 0] + c * pts[:, 0] - s * pts[:, 1],
+                                       poses[owner, 1] + s * pts[:, 0] + c * pts[:, 1]])
+        self.normals = np.column_stack([c * nrm[:, 0] - s * nrm[:, 1], s * nrm[:, 0] + c * nrm[:, 1]])
+        self.planar = np.concatenate([sc.planar for sc in scans])
+
+    def reference(self, keyframes: list[int], voxel_m: float) -> ReferenceCloud:
+        rows = np.concatenate([np.arange(self._starts[i], self._starts[i + 1]) for i in keyframes])
+        return merged_reference(self.points[rows], self.normals[rows], self.planar[rows], voxel_m)
