@@ -378,7 +378,7 @@ def report_dict(results: Sequence[RunResult], settings: Mapping[str, Any]) -> di
 
 def timing_note(jobs: int) -> str:
     if jobs == 1:
-        return "times: one run at a time; split from the pipeline's timings_s, other = wall - the three."
+        return "times: one run at a time; split from the pipeline's timings_s, other = wall - the stages."
     return f"times: {jobs} runs in parallel shared the CPU; rerun with --jobs 1 for meaningful timings."
 
 
@@ -388,10 +388,12 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
                levels: Sequence[str] = LEVELS, seeds: Sequence[int] = SEEDS,
                config: Mapping[str, Any] | None = None, via_http: str | None = None,
                out_dir: str | Path = "bench-out", jobs: int = 1, max_scans: int | None = None,
-               emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
+               consistency: bool = False, emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
     """Make the noisy logs, replay and score every (building, level, seed); the report's JSON object.
 
     ``emit`` receives the table as it grows (header, one row per run, then the summary).
+    ``consistency``: also the map consistency of each estimate and of its reference
+    (:mod:`clients.consistency`), a figure that needs no reference.
     """
     shared = check_shared_dir(shared)
     out_dir = Path(out_dir)
@@ -404,6 +406,38 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
                                    "scorer": "shared/bench/score.py"})
     emit("")
     emit(format_summary(report["summary"]))
+    if consistency:
+        report["consistency"] = consistency_rows(results, out_dir, max_scans)
+        emit("")
+        emit(format_consistency_rows(report["consistency"]))
     emit(timing_note(jobs))
     return report
+
+
+def consistency_rows(results: Sequence[RunResult], out_dir: Path,
+                     max_scans: int | None = None) -> list[dict[str, Any]]:
+    """Per run, the map consistency of the estimate (in ``out_dir``) and of the reference, from the run's log."""
+    from clients.consistency import trajectory_consistency
+    from graph.exports import read_tum_trajectory
+
+    rows = []
+    for r in results:
+        carmen = load_log(r.case.log_path, max_scans)
+        est = trajectory_consistency(*read_tum_trajectory(out_dir / f"{r.case.name}.est.tum"), carmen)
+        ref = trajectory_consistency(*read_tum_trajectory(r.case.ref_path), carmen)
+        rows.append({"building": r.case.building, "level": r.case.level, "seed": r.case.seed,
+                     "estimate": est.as_dict(), "reference": ref.as_dict()})
+    return rows
+
+
+def format_consistency_rows(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Median / mean / p90 distance to another pass's return, cm, estimate against reference."""
+    def cm(c):
+        return "/".join(_fig(None if c[k] is None else 100 * c[k], 2) for k in ("median_m", "mean_m", "p90_m"))
+
+    lines = ["map consistency (median/mean/p90 cm to the nearest return of another pass; smaller is more "
+             "consistent):", f"{'building':<8} {'level':<7} {'seed':>4} {'estimate':>18} {'reference':>18}"]
+    lines += [f"{r['building']:<8} {r['level']:<7} {r['seed']:>4} {cm(r['estimate']):>18} {cm(r['reference']):>18}"
+              for r in rows]
+    return "\n".join(lines)
 

@@ -209,7 +209,7 @@ def _bench_slam_command(args: argparse.Namespace) -> int:
 
     report = bench_slam(shared=args.shared, buildings=args.buildings, levels=args.levels, seeds=args.seeds,
                         config=parse_config(args.config), via_http=args.via_http, out_dir=args.out,
-                        jobs=args.jobs, max_scans=args.max_scans,
+                        jobs=args.jobs, max_scans=args.max_scans, consistency=args.consistency,
                         emit=lambda line: print(line, flush=True))
     print(json.dumps(report))
     return 0
@@ -298,6 +298,9 @@ def _add_bench_commands(commands) -> None:
                    help="runs in parallel processes (default 1); timings are only meaningful with 1")
     p.add_argument("--max-scans", type=_positive_int, default=None, metavar="N",
                    help="replay only the first N scans of each log (scored on those; coverage says how many)")
+    p.add_argument("--consistency", action="store_true",
+                   help="also each estimate's and each reference's map consistency (needs no reference; "
+                        "about a second per run)")
     p.set_defaults(run=_bench_slam_command)
     p = benches.add_parser(
         "pso", help="seed 000 Fig. 6: PSO vs a local optimiser aligning 2, 4 and 7 segments to a line map",

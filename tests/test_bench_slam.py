@@ -13,12 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.bench_slam import (BenchCase, evaluate_scorer, format_summary, load_log, referee_scorer,
-                                replay_in_process, report_dict, run_bench, table_header, table_row)
+from clients.bench_slam import (BenchCase, consistency_rows, evaluate_scorer, format_consistency_rows,
+                                format_summary, load_log, referee_scorer, replay_in_process, report_dict,
+                                run_bench, table_header, table_row)
 from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
 from clients.cli import main
+from clients.consistency import trajectory_consistency
 from clients.sim import l_shaped_floor, simulate_run
-from graph.exports import write_tum_trajectory
+from graph.exports import read_tum_trajectory, write_tum_trajectory
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"
@@ -90,6 +92,20 @@ def test_in_process_runs_settle_like_the_server(tmp_path):
     assert run_status["refinement"]["keyframes_refined"] == run_status["keyframes"] > 0
     assert run.split_s["refinement"] > 0                    # its time is its own, not hidden in "other"
     assert sum(run.split_s.values()) == pytest.approx(run.wall_s, abs=0.01)
+
+
+def test_consistency_of_estimate_and_reference(tmp_path):
+    case, odometry_path = sim_case(tmp_path, seed=7, n_scans=240)
+    results = run_bench([case], tmp_path / "out", evaluate_scorer)
+    (row,) = consistency_rows(results, tmp_path / "out")
+    est, ref = row["estimate"], row["reference"]
+    assert est["scans"] == ref["scans"] == 240 and est["compared"] > 0.5 * est["returns"]
+    # The reference is the simulator's truth: the estimate is close to it, odometry far from it
+    assert ref["median_m"] <= est["median_m"] < 2 * ref["median_m"] + 0.005, (est, ref)
+    odometry = trajectory_consistency(*read_tum_trajectory(odometry_path), load_log(case.log_path))
+    assert odometry.median_m > 2 * est["median_m"], (odometry, est)
+    text = format_consistency_rows([row])
+    assert "map consistency" in text and text.splitlines()[-1].split()[:3] == ["sim", "medium", "7"]
 
 
 def test_replay_through_a_running_server(live_server, tmp_path):
