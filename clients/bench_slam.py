@@ -340,7 +340,8 @@ _ROW = ("{building:<8} {level:<7} {seed:>4} {scans:>5} {wall:>7} {rate:>7} {ate:
 def table_header() -> str:
     head = _ROW.format(building="building", level="level", seed="seed", scans="scans", wall="wall s",
                        rate="scans/s", ate="ate_rmse", rpe_t="rpe1_t", rpe_r="rpe1_r", final="final_t",
-                       loops="loops", match="match s", loop="loop s", opt="optim s", refine="refine s", other="other s")
+                       loops="loops", match="match s", loop="loop s", opt="optim s", refine="refine s",
+                       other="other s")
     return head + "\n" + "-" * len(head)
 
 
@@ -351,7 +352,8 @@ def table_row(r: RunResult) -> str:
                        rpe_t=_fig(s.get("rpe1_t"), 4), rpe_r=_fig(s.get("rpe1_r"), 3),
                        final=_fig(s.get("final_t"), 3), loops=f"{r.loops['accepted']}/{r.loops['rejected']}",
                        match=f"{t['scan_matching']:.2f}", loop=f"{t['loop_search']:.2f}",
-                       opt=f"{t['optimisation']:.2f}", refine=f"{t['refinement']:.2f}", other=f"{t['other']:.2f}")
+                       opt=f"{t['optimisation']:.2f}", refine=f"{t['refinement']:.2f}",
+                       other=f"{t['other']:.2f}")
 
 
 def format_summary(summary: Sequence[Mapping[str, Any]]) -> str:

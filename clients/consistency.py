@@ -109,11 +109,13 @@ def _nearest_other_pass(xy: np.ndarray, path_m: np.ndarray, min_path_m: float, r
 
 def trajectory_consistency(stamps, poses, carmen: CarmenLog, max_range_m: float = MAX_RANGE_M,
                            min_path_m: float = MIN_PATH_M, radius_m: float = RADIUS_M) -> Consistency:
-    """Consistency of a log's scans placed by a trajectory (stamps (n,) sorted s, poses (n, 3) of the laser).
+    """Consistency of a log's scans placed by a trajectory (stamps (n,) s, poses (n, 3) of the laser).
 
     Each scan takes the pose nearest in time within MAX_DT_S; scans without one are left out.
     """
     stamps, poses = np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 3)
+    order = np.argsort(stamps, kind="stable")
+    stamps, poses = stamps[order], poses[order]
     if not len(stamps) or not len(carmen):
         raise ConsistencyError("nothing to compare: the trajectory or the log is empty")
     scan_stamps = np.array([s.stamp for s in carmen])
