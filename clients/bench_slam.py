@@ -83,6 +83,7 @@ class RunResult:
     scores: dict[str, float]
     loops: dict[str, int]
     split_s: dict[str, float]    # scan_matching, loop_search, optimisation, refinement, other
+    lines: dict[str, int] = field(default_factory=dict)   # line landmarks and pose–line factors
 
     @property
     def scans_per_s(self) -> float:
@@ -93,7 +94,7 @@ class RunResult:
                 "log": str(self.case.log_path), "reference": str(self.case.ref_path),
                 "scans": self.scans, "wall_s": round(self.wall_s, 3),
                 "scans_per_s": round(self.scans_per_s, 2), "scores": self.scores,
-                "loop_closures": self.loops, "time_split_s": self.split_s}
+                "loop_closures": self.loops, "lines": self.lines, "time_split_s": self.split_s}
 
 
 # -- making cases ----------------------------------------------------------------
@@ -267,10 +268,15 @@ def run_bench(cases: Sequence[BenchCase], out_dir: Path, scorer: Scorer, *,
             if status.get("scans_processed", run.scans) != run.scans:
                 log.warning("%s: %s of %d scans processed", job.case.name, status.get("scans_processed"), run.scans)
             result = RunResult(job.case, run.scans, run.wall_s, scorer(job.case.ref_path, run.est_path),
-                               _loop_counts(status), time_split(status, run.wall_s))
+                               _loop_counts(status), time_split(status, run.wall_s), _line_counts(status))
             on_result(result)
             results.append(result)
     return results
+
+
+def _line_counts(status: Mapping[str, Any]) -> dict[str, int]:
+    lines = status.get("lines") or {}
+    return {k: int(lines.get(k, 0)) for k in ("landmarks", "factors")}
 
 
 def _loop_counts(status: Mapping[str, Any]) -> dict[str, int]:
@@ -334,13 +340,14 @@ def _mean(values) -> float | None:
 
 
 _ROW = ("{building:<8} {level:<7} {seed:>4} {scans:>5} {wall:>7} {rate:>7} {ate:>8} {rpe_t:>7} {rpe_r:>7} "
-        "{final:>7} {loops:>7} {match:>7} {loop:>7} {opt:>7} {refine:>8} {other:>7}")
+        "{final:>7} {loops:>7} {lines:>9} {match:>7} {loop:>7} {opt:>7} {refine:>8} {other:>7}")
 
 
 def table_header() -> str:
     head = _ROW.format(building="building", level="level", seed="seed", scans="scans", wall="wall s",
                        rate="scans/s", ate="ate_rmse", rpe_t="rpe1_t", rpe_r="rpe1_r", final="final_t",
-                       loops="loops", match="match s", loop="loop s", opt="optim s", refine="refine s",
+                       loops="loops", lines="lines", match="match s", loop="loop s", opt="optim s",
+                       refine="refine s",
                        other="other s")
     return head + "\n" + "-" * len(head)
 
@@ -351,6 +358,7 @@ def table_row(r: RunResult) -> str:
                        wall=f"{r.wall_s:.2f}", rate=f"{r.scans_per_s:.1f}", ate=_fig(s.get("ate_rmse"), 4),
                        rpe_t=_fig(s.get("rpe1_t"), 4), rpe_r=_fig(s.get("rpe1_r"), 3),
                        final=_fig(s.get("final_t"), 3), loops=f"{r.loops['accepted']}/{r.loops['rejected']}",
+                       lines=f"{r.lines['landmarks']}/{r.lines['factors']}" if r.lines.get("landmarks") else "-",
                        match=f"{t['scan_matching']:.2f}", loop=f"{t['loop_search']:.2f}",
                        opt=f"{t['optimisation']:.2f}", refine=f"{t['refinement']:.2f}",
                        other=f"{t['other']:.2f}")

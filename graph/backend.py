@@ -15,7 +15,8 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from graph.errors import GraphError
-from graph.line_factors import FactorTimer, measurement_noise, normalised_landmark, pose_line_factor
+from graph.line_factors import (FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, FactorTimer, measurement_noise,
+                                normalised_landmark, pose_line_factor)
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +36,36 @@ class FactorRecord:
 def gaussian_from_information(information: np.ndarray) -> gtsam.noiseModel.Base:
     info = 0.5 * (information + information.T)
     return gtsam.noiseModel.Gaussian.Information(info)
+
+
+BATCH_MAX_ITERATIONS = 50
+
+
+def gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int = 50,
+                 relative_tolerance: float = 1e-5, max_halvings: int = 5) -> gtsam.Values:
+    """Gauss-Newton with step halving: linearise, solve, retract; keep a step only if the error falls.
+
+    For graphs with Python CustomFactors. GTSAM's optimizers spend about ten times what one
+    linearise + solve costs per iteration on such graphs (Intel with line landmarks: 0.22 s
+    against 22 ms; with C++ factors only the two agree), so the loop is run from here.
+    Stops when an accepted step lowers the error by less than ``relative_tolerance``.
+    """
+    values, error = gtsam.Values(initial), graph.error(initial)
+    for _ in range(max_iterations):
+        delta = graph.linearize(values).optimize()
+        for _ in range(max_halvings + 1):
+            candidate = values.retract(delta)
+            new_error = graph.error(candidate)
+            if new_error <= error:
+                break
+            delta = delta.scale(0.5)
+        else:
+            return values                  # no step lowers the error: at a minimum, to this precision
+        decrease = error - new_error
+        values, error = candidate, new_error
+        if decrease <= relative_tolerance * max(error, 1e-12):
+            break
+    return values
 
 
 class PoseGraph:
@@ -60,6 +91,7 @@ class PoseGraph:
         self.optimise_s = 0.0
         self.last_update_ms = 0.0
         self._landmarks: list[int] = []
+        self._python_factors = False   # CustomFactors (lines, spots): the batch uses gauss_newton
         self.line_factors = 0
         self.line_timer = FactorTimer()
 
@@ -110,16 +142,19 @@ class PoseGraph:
         self._landmarks.append(k)
 
     def add_line_observation(self, i: int, k: int, measured, covariance, base2laser,
-                             floor_sigmas=(0.02, 0.017), huber_scale: float | None = 1.345) -> None:
+                             floor_sigmas=(FLOOR_SIGMA_RHO_M, FLOOR_SIGMA_ALPHA_RAD),
+                             huber_scale: float | None = 1.345) -> None:
         """Keyframe i saw landmark k as the laser-frame line ``measured`` (ρ, α) with covariance (2, 2)."""
         noise = measurement_noise(covariance, floor_sigmas[0], floor_sigmas[1], huber_scale)
         f = pose_line_factor(X(i), L(k), measured, base2laser, noise, self.line_timer)
+        self._python_factors = True
         self._new_factors.add(f)
         self._all_factors.add(f)
         self.line_factors += 1
 
     def add_factor(self, factor: gtsam.NonlinearFactor) -> None:
         """Any other factor on the graph's variables (camera spots); kept for batch re-optimisation."""
+        self._python_factors |= isinstance(factor, gtsam.CustomFactor)
         self._new_factors.add(factor)
         self._all_factors.add(factor)
 
@@ -159,9 +194,12 @@ class PoseGraph:
         if self._new_factors.size():
             self.update()
         t0 = time.perf_counter()
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(50)
-        result = gtsam.LevenbergMarquardtOptimizer(self._all_factors, self._estimate, params).optimize()
+        if self._python_factors:
+            result = gauss_newton(self._all_factors, self._estimate, BATCH_MAX_ITERATIONS)
+        else:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(BATCH_MAX_ITERATIONS)
+            result = gtsam.LevenbergMarquardtOptimizer(self._all_factors, self._estimate, params).optimize()
         self._isam = gtsam.ISAM2(self._params)
         self._isam.update(self._all_factors, result)
         self._estimate = self._isam.calculateEstimate()

@@ -148,10 +148,14 @@ class LineLandmarks(_Strict):
     """Walls as (ρ, α) landmarks in the pose graph (graph.line_factors); off by default."""
 
     enabled: bool = Field(False, description="extract segments per keyframe and add pose–line factors")
-    floor_sigma_rho_m: float = Field(0.02, gt=0, description="added in quadrature to a segment's ρ sigma")
-    floor_sigma_alpha_rad: float = Field(0.017, gt=0, description="added in quadrature to a segment's α sigma")
+    floor_sigma_rho_m: float = Field(
+        0.04, gt=0, description="added in quadrature to a segment's ρ sigma: what range noise does not model "
+                                "(rough walls, furniture, the pose's error within the scan)")
+    floor_sigma_alpha_rad: float = Field(0.035, gt=0, description="added in quadrature to a segment's α sigma")
     huber_scale: float = Field(1.345, gt=0, description="robust kernel width, in sigmas")
-    min_length_m: float = Field(0.5, gt=0, description="shorter segments add no factor")
+    min_length_m: float = Field(
+        2.0, gt=0, description="shorter segments add no factor (they constrain little and each landmark "
+                               "widens iSAM2's cliques)")
     min_sightings: int = Field(2, ge=1, description="a wall seen by fewer consecutive keyframes adds no landmark")
     max_span_keyframes: int = Field(
         10, ge=1, description="a landmark's sightings span at most this many keyframes, then the wall continues "

@@ -29,9 +29,12 @@ import gtsam
 import numpy as np
 
 # Added in quadrature to a segment's range-noise covariance: what it does not model
-# (rough walls, a corner point in the fit, the pose's own error within the scan)
-FLOOR_SIGMA_RHO_M = 0.02
-FLOOR_SIGMA_ALPHA_RAD = math.radians(1.0)
+# (rough walls, a corner point in the fit, the pose's own error within the scan).
+# The same as graph.config.LineLandmarks' defaults (tests/test_line_factors.py checks it); 2 cm / 1°
+# weighted the walls about twice as hard as the scan-matching edges at the optimum (normalised
+# residuals) and bent ACES's map
+FLOOR_SIGMA_RHO_M = 0.04
+FLOOR_SIGMA_ALPHA_RAD = 0.035
 HUBER_SCALE = 1.345          # in sigmas: 95 % efficiency on Gaussian residuals
 
 

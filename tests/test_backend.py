@@ -7,7 +7,7 @@ import pytest
 from gtsam.symbol_shorthand import X
 
 from frontends.pose2d import between, compose
-from graph.backend import PoseGraph
+from graph.backend import PoseGraph, gauss_newton
 from graph.errors import GraphError
 
 SIGMAS = np.array([0.05, 0.05, np.radians(2.0)])   # x m, y m, theta rad per step
@@ -152,3 +152,35 @@ def test_records_and_first_pose_rules():
     assert (rec.i, rec.j, rec.kind, rec.robust) == (0, 1, "odometry", True)
     np.testing.assert_allclose(graph.pose(0), [1.0, 2.0, 0.5], atol=1e-6)
     np.testing.assert_allclose(graph.pose(1), compose([1.0, 2.0, 0.5], [1.0, 0.0, 0.0]), atol=1e-6)
+
+
+def test_gauss_newton_reaches_levenberg_marquardts_optimum_with_python_factors(closed_square):
+    _, _, _, increments, loop = closed_square
+    expected = fresh_levenberg_marquardt(increments, loop)
+    # The same problem, its loop as a Python CustomFactor (the batch's path for line and spot factors)
+    g, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas([1e-3, 1e-3, 1e-4])))
+    init.insert(X(0), gtsam.Pose2())
+    pose = np.zeros(3)
+    step = gtsam.noiseModel.Gaussian.Information(STEP_INFO)
+    for i, inc in enumerate(increments):
+        g.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(*inc), step))
+        pose = compose(pose, inc)
+        init.insert(X(i + 1), gtsam.Pose2(*pose))
+    measured, n = gtsam.Pose2(*loop), len(increments)
+
+    def loop_error(this, values, jacobians):
+        a, b = values.atPose2(this.keys()[0]), values.atPose2(this.keys()[1])
+        h_a, h_b = np.zeros((3, 3), order="F"), np.zeros((3, 3), order="F")
+        rel = a.between(b, h_a, h_b)
+        error = gtsam.Pose2.Logmap(measured.between(rel))
+        if jacobians is not None:    # first order near the optimum: Logmap's Jacobian ~ identity
+            jacobians[0], jacobians[1] = h_a, h_b
+        return error
+
+    g.add(gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Information(LOOP_INFO), [X(0), X(n)], loop_error))
+    result = gauss_newton(g, init)
+    got = np.array([[result.atPose2(X(i)).x(), result.atPose2(X(i)).y(), result.atPose2(X(i)).theta()]
+                    for i in range(n + 1)])
+    np.testing.assert_allclose(got, expected, atol=1e-4)
+    assert g.error(result) < 1e-3 * g.error(init)

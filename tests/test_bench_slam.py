@@ -65,6 +65,7 @@ def test_runner_table_and_json_on_simulated_runs(tmp_path):
         assert sum(split.values()) == pytest.approx(run["wall_s"], abs=0.01)
         assert run["scans_per_s"] == pytest.approx(run["scans"] / run["wall_s"], rel=0.01)
         assert {"accepted", "rejected"} <= run["loop_closures"].keys()
+        assert run["lines"] == {"landmarks": 0, "factors": 0}       # lines are off by default
 
     (group,) = parsed["summary"]
     assert group["seeds"] == [1, 2] and group["ate_ratio"]["1"] == 1.0
@@ -92,6 +93,14 @@ def test_in_process_runs_settle_like_the_server(tmp_path):
     assert run_status["refinement"]["keyframes_refined"] == run_status["keyframes"] > 0
     assert run.split_s["refinement"] > 0                    # its time is its own, not hidden in "other"
     assert sum(run.split_s.values()) == pytest.approx(run.wall_s, abs=0.01)
+
+
+def test_the_report_counts_line_landmarks_and_factors(tmp_path):
+    case, _ = sim_case(tmp_path, seed=8, n_scans=120)
+    (run,) = run_bench([case], tmp_path / "out", evaluate_scorer, config={"lines": {"enabled": True}})
+    assert run.lines["landmarks"] > 0 and run.lines["factors"] >= 2 * run.lines["landmarks"]
+    assert f"{run.lines['landmarks']}/{run.lines['factors']}" in table_row(run).split()
+    assert "lines" in table_header().split()
 
 
 def test_consistency_of_estimate_and_reference(tmp_path):

@@ -9,8 +9,9 @@ import pytest
 from gtsam.symbol_shorthand import L, X
 
 from clients.sim import square_room, simulate_run
-from graph.config import SessionConfig
-from graph.line_factors import landmark_from_observation, line_error, measurement_noise, pose_line_factor
+from graph.config import LineLandmarks, SessionConfig
+from graph.line_factors import (FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, landmark_from_observation, line_error,
+                                measurement_noise, pose_line_factor)
 from graph.pipeline import SlamPipeline
 from worlds import feed_run, position_errors
 
@@ -88,6 +89,11 @@ def test_custom_factor_linearises_with_the_analytic_jacobians():
     # The initial value is the observation carried into the map frame: zero error there
     exact = landmark_from_observation(pose, base2laser, measured)
     np.testing.assert_allclose(line_error(pose, base2laser, exact, measured), 0.0, atol=1e-12)
+
+
+def test_the_factor_floors_are_the_session_defaults():
+    lines = LineLandmarks()
+    assert (lines.floor_sigma_rho_m, lines.floor_sigma_alpha_rad) == (FLOOR_SIGMA_RHO_M, FLOOR_SIGMA_ALPHA_RAD)
 
 
 def test_noise_floor_and_kernel():
