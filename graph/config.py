@@ -292,6 +292,9 @@ class LocalisationConfig(_Strict):
     occupied_threshold: float = Field(0.65, gt=0, lt=1, description="cells above this probability are walls")
     range_sigma_m: float = Field(0.02, gt=0, description="laser range noise, for the ICP covariance")
     covariance_inflation: float = Field(25.0, ge=1, description="variance factor on Censi's covariance")
+    scan_to_scan: bool = Field(
+        True, description="predict with the odometry fused (Covariance Intersection) with an ICP match of the scan "
+                          "against the previous one, as mapping does; off: odometry alone")
     max_correspondence_m: float = Field(0.5, gt=0, description="ICP association gate of the first iterations")
     min_correspondence_m: float = Field(0.1, gt=0)
     min_inlier_ratio: float = Field(0.3, ge=0, le=1, description="below it a match is not used")

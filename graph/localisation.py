@@ -3,9 +3,13 @@
 The robot's base pose in the map frame is tracked scan by scan (an extended Kalman
 filter on SE(2) in (x, y, θ)):
 
-* predict: x⁻ = x ⊕ δ with δ the odometry increment since the last scan and its
-  covariance Q (α-model, or the robot's reported covariances); P⁻ = J₁ P J₁ᵀ + J₂ Q J₂ᵀ
-  (seed 000 eqs. 10-11);
+* predict: x⁻ = x ⊕ δ with δ the increment since the last scan and its covariance Q;
+  P⁻ = J₁ P J₁ᵀ + J₂ Q J₂ᵀ (seed 000 eqs. 10-11). δ is the odometry increment (α-model,
+  or the robot's reported covariances) fused by Covariance Intersection with an ICP match
+  of the scan against the previous scan, as the mapping pipeline forms its edges
+  (``scan_to_scan``; without a good match, or switched off, the odometry alone). Wheel
+  odometry can be decimetres off in one step, and a map match started that far off can
+  settle in a wrong minimum along a corridor;
 * correct: the scan matched against the map from x⁻ — point-to-line ICP against the
   occupied cells with Censi's covariance (seed 000 eq. 14) × ``covariance_inflation``,
   or X1SMSM (seed 004 §5) against map-scans ray-cast into the map (fixed sigmas: X1SMSM
@@ -26,14 +30,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from frontends.errors import CairnError
+from frontends.errors import CairnError, DegenerateMatch
+from frontends.fusion import CiCriterion, covariance_intersection
 from frontends.icp import IcpParams, match
 from frontends.odometry import AlphaNoise, increment_with_covariance
 from frontends.pose2d import compose, compose_jacobians, invert, wrap_angle
 from frontends.scan import LaserScan, voxel_downsample
+from frontends.submap import OrientedScan, assemble_reference, orient_scan
 from frontends.x1smsm import X1smsmParams, close_scan, global_localise, x1smsm_match
 from graph.config import LocalisationConfig, LocalisationMatcher, SessionConfig
 from graph.errors import GraphError
+from graph.local_matching import inverse_psd
 from graph.localisation_map import LocalisationMap
 from graph.measurement_input import MeasurementInput
 from graph.snapshot import Snapshot
@@ -41,6 +48,8 @@ from graph.snapshot import Snapshot
 log = logging.getLogger(__name__)
 
 VOXEL_M = 0.05                 # the matched scan's downsampling cell
+SCAN_TO_SCAN_MIN_INLIERS = 0.15   # a scan-to-scan match below these is not used (ScanMatching's defaults)
+SCAN_TO_SCAN_MAX_RMSE_M = 0.08
 KEYFRAME_M, KEYFRAME_RAD = 0.25, 0.25   # scans kept for the session's own map rendering
 
 
@@ -168,6 +177,7 @@ def kalman_fuse(x_pred, p_pred, z, r) -> tuple[np.ndarray, np.ndarray, float]:
 @dataclass
 class _Counters:
     scans_processed: int = 0
+    scan_matches: int = 0          # predictions fused with a scan-to-scan match
     matches_used: int = 0
     matches_poor: int = 0
     matches_gated: int = 0
@@ -195,6 +205,7 @@ class LocalisationPipeline:
         self._x: np.ndarray | None = None           # base2map
         self._p: np.ndarray | None = None
         self._last_odom = None                      # (pose, uncertainty) at the last processed scan
+        self._last_scan: OrientedScan | None = None   # its matching points, base frame
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._covs: list[np.ndarray] = []
@@ -229,8 +240,9 @@ class LocalisationPipeline:
         if self._x is None:
             self._start(scan)
         else:
-            # Predict with the odometry increment since the last scan (seed 000 eqs. 10-11)
+            # Predict with the increment since the last scan (seed 000 eqs. 10-11)
             delta, q = increment_with_covariance(*self._last_odom, odom, odom_unc, self._noise)
+            delta, q = self._with_scan_match(scan, delta, q)
             j1, j2 = compose_jacobians(self._x, delta)
             x_pred = compose(self._x, delta)
             p_pred = j1 @ self._p @ j1.T + j2 @ q @ j2.T
@@ -238,6 +250,30 @@ class LocalisationPipeline:
         self.counters.timings_s["matching"] += time.perf_counter() - t0
         self._last_odom = (np.asarray(odom, float), odom_unc)
         self._record(scan)
+
+    def _with_scan_match(self, scan: LaserScan, delta: np.ndarray, q: np.ndarray):
+        """The odometry increment fused with the scan matched against the previous scan (CI, seed 000)."""
+        previous = self._last_scan
+        self._last_scan = None
+        if self.cfg.scan_to_scan:
+            self._last_scan = orient_scan(scan.points(max_range_m=self.config.map.max_range_m), scan.angle_increment,
+                                          self._base2laser, VOXEL_M)
+        if previous is None or self._last_scan is None:
+            return delta, q
+        params = _icp_params(self.cfg)
+        if min(previous.size, self._last_scan.size) < params.min_inliers:
+            return delta, q
+        try:
+            r = match(self._last_scan.points, assemble_reference(np.zeros((1, 3)), [previous], 0.5 * VOXEL_M),
+                      delta, params)
+        except DegenerateMatch:
+            return delta, q
+        if r.inlier_ratio < SCAN_TO_SCAN_MIN_INLIERS or r.rmse_m > SCAN_TO_SCAN_MAX_RMSE_M:
+            return delta, q
+        self.counters.scan_matches += 1
+        fused = covariance_intersection(delta, inverse_psd(q), r.pose, r.information / self.cfg.covariance_inflation,
+                                        CiCriterion.trace)
+        return fused.mean, fused.covariance
 
     def _start(self, scan: LaserScan) -> None:
         cfg = self.cfg
@@ -303,7 +339,7 @@ class LocalisationPipeline:
             "scans_without_odometry": self._input.scans_without_odometry,
             "keyframes": len(self._kf_index),
             "last_stamp": self._stamps[-1] if self._stamps else None,
-            "localisation": {"matches_used": c.matches_used, "matches_poor": c.matches_poor,
+            "localisation": {"scan_matches": c.scan_matches, "matches_used": c.matches_used, "matches_poor": c.matches_poor,
                              "matches_gated": c.matches_gated, "match_failures": c.match_failures,
                              "global_localisations": c.global_localisations, "last_match": self._last_quality},
             "spots_ignored": c.spots_ignored,

@@ -107,3 +107,27 @@ def test_store_migration_keeps_old_files_and_adds_maps(tmp_path):
         reopened.get_map("absent")
     assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == 4
     reopened.close()
+
+
+def test_a_wheel_slip_is_caught_by_matching_the_scan_against_the_previous_one():
+    # The wheels report 0.3 m of forward motion the robot did not make, halfway along the corridor
+    plan = l_shaped_floor()
+    run = simulate_run(plan, 120, np.random.default_rng(5), "low")
+    slip = 60
+    odom = run.odom_poses.copy()
+    odom[slip:, :2] += 0.3 * np.column_stack([np.cos(odom[slip - 1, 2]), np.sin(odom[slip - 1, 2])])
+    lmap = LocalisationMap(floor_grid(plan.walls))
+    x0 = run.true_poses[0]
+    errors, counters = {}, {}
+    for scan_to_scan in (True, False):
+        cfg = localisation_config(initial_pose={"x": x0[0], "y": x0[1], "theta": x0[2]}, scan_to_scan=scan_to_scan)
+        pipeline = LocalisationPipeline(cfg, lmap)
+        for t, o, scan in zip(run.stamps, odom, run.scans):
+            pipeline.add_odometry(t, o)
+            pipeline.add_scan(scan)
+        poses = pipeline.snapshot().poses
+        errors[scan_to_scan] = float(np.hypot(*(poses[slip, :2] - run.true_poses[slip, :2])))
+        counters[scan_to_scan] = pipeline.status()["localisation"]["scan_matches"]
+    # Odometry alone puts the prediction 0.3 m off, and the map match does not pull it back here
+    assert errors[True] < 0.06 and errors[False] > 0.15, errors
+    assert counters[True] >= 110 and counters[False] == 0
