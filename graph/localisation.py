@@ -237,35 +237,33 @@ class LocalisationPipeline:
     def _process(self, scan: LaserScan, odom: np.ndarray, odom_unc) -> None:
         self._input.odometry.prune(scan.stamp)
         t0 = time.perf_counter()
+        current = (orient_scan(scan.points(max_range_m=self.config.map.max_range_m), scan.angle_increment,
+                               self._base2laser, VOXEL_M) if self.cfg.scan_to_scan else None)
         if self._x is None:
             self._start(scan)
         else:
             # Predict with the increment since the last scan (seed 000 eqs. 10-11)
             delta, q = increment_with_covariance(*self._last_odom, odom, odom_unc, self._noise)
-            delta, q = self._with_scan_match(scan, delta, q)
+            delta, q = self._with_scan_match(current, delta, q)
             j1, j2 = compose_jacobians(self._x, delta)
             x_pred = compose(self._x, delta)
             p_pred = j1 @ self._p @ j1.T + j2 @ q @ j2.T
             self._x, self._p = self._correct(scan, x_pred, p_pred)
         self.counters.timings_s["matching"] += time.perf_counter() - t0
         self._last_odom = (np.asarray(odom, float), odom_unc)
+        self._last_scan = current
         self._record(scan)
 
-    def _with_scan_match(self, scan: LaserScan, delta: np.ndarray, q: np.ndarray):
+    def _with_scan_match(self, current: OrientedScan | None, delta: np.ndarray, q: np.ndarray):
         """The odometry increment fused with the scan matched against the previous scan (CI, seed 000)."""
         previous = self._last_scan
-        self._last_scan = None
-        if self.cfg.scan_to_scan:
-            self._last_scan = orient_scan(scan.points(max_range_m=self.config.map.max_range_m), scan.angle_increment,
-                                          self._base2laser, VOXEL_M)
-        if previous is None or self._last_scan is None:
+        if previous is None or current is None:
             return delta, q
         params = _icp_params(self.cfg)
-        if min(previous.size, self._last_scan.size) < params.min_inliers:
+        if min(previous.size, current.size) < params.min_inliers:
             return delta, q
         try:
-            r = match(self._last_scan.points, assemble_reference(np.zeros((1, 3)), [previous], 0.5 * VOXEL_M),
-                      delta, params)
+            r = match(current.points, assemble_reference(np.zeros((1, 3)), [previous], 0.5 * VOXEL_M), delta, params)
         except DegenerateMatch:
             return delta, q
         if r.inlier_ratio < SCAN_TO_SCAN_MIN_INLIERS or r.rmse_m > SCAN_TO_SCAN_MAX_RMSE_M:
@@ -339,9 +337,10 @@ class LocalisationPipeline:
             "scans_without_odometry": self._input.scans_without_odometry,
             "keyframes": len(self._kf_index),
             "last_stamp": self._stamps[-1] if self._stamps else None,
-            "localisation": {"scan_matches": c.scan_matches, "matches_used": c.matches_used, "matches_poor": c.matches_poor,
-                             "matches_gated": c.matches_gated, "match_failures": c.match_failures,
-                             "global_localisations": c.global_localisations, "last_match": self._last_quality},
+            "localisation": {"scan_matches": c.scan_matches, "matches_used": c.matches_used,
+                             "matches_poor": c.matches_poor, "matches_gated": c.matches_gated,
+                             "match_failures": c.match_failures, "global_localisations": c.global_localisations,
+                             "last_match": self._last_quality},
             "spots_ignored": c.spots_ignored,
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
         }
