@@ -185,12 +185,9 @@ def load_log(log_path: Path, max_scans: int | None = None) -> CarmenLog:
 
 def feed_log(pipeline, carmen: CarmenLog) -> None:
     """Feed a log to a pipeline (mapping or localisation): per record its odometry, then its scan."""
-    from frontends.scan import LaserScan
-
-    for s in carmen:
+    for i, s in enumerate(carmen):
         pipeline.add_odometry(s.stamp, s.odom)
-        pipeline.add_scan(LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
-                                    range_min=carmen.range_min_m, range_max=carmen.max_range_m, ranges=s.ranges))
+        pipeline.add_scan(carmen.laser_scan(i))
 
 
 def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, Any] | None = None) -> SlamRun:
@@ -430,11 +427,15 @@ def consistency_rows(results: Sequence[RunResult], out_dir: Path,
     from clients.consistency import trajectory_consistency
     from graph.exports import read_tum_trajectory
 
-    rows = []
+    rows, references = [], {}
     for r in results:
         carmen = load_log(r.case.log_path, max_scans)
         est = trajectory_consistency(*read_tum_trajectory(out_dir / f"{r.case.name}.est.tum"), carmen)
-        ref = trajectory_consistency(*read_tum_trajectory(r.case.ref_path), carmen)
+        # Every level and seed of a building has the same scans and the same reference: score it once
+        key = (r.case.building, r.case.ref_path.read_bytes())
+        if key not in references:
+            references[key] = trajectory_consistency(*read_tum_trajectory(r.case.ref_path), carmen)
+        ref = references[key]
         rows.append({"building": r.case.building, "level": r.case.level, "seed": r.case.seed,
                      "estimate": est.as_dict(), "reference": ref.as_dict()})
     return rows

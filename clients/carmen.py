@@ -103,6 +103,14 @@ class CarmenLog:
         """The first n scans as a log with the same metadata."""
         return replace(self, scans=self.scans[:n])
 
+    def laser_scan(self, i: int):
+        """Scan i as a :class:`frontends.scan.LaserScan`, with the log's range limits."""
+        from frontends.scan import LaserScan
+
+        s = self.scans[i]
+        return LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
+                         range_min=self.range_min_m, range_max=self.max_range_m, ranges=s.ranges)
+
     @property
     def stamps(self) -> np.ndarray:
         """(n,) s."""

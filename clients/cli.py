@@ -52,18 +52,24 @@ def replay(log_path: str | Path, url: str, session: str | None = None,
     ``odometry_source="wheels"`` sends encoder ticks and IMU yaw rates synthesised from the
     log's poses, with the config's wheel geometry (see :mod:`clients.wheel_synth`).
     """
-    carmen = read_carmen_log(log_path, max_range_m=max_range_m)
-    if not len(carmen):
-        raise UsageError(f"{log_path}: no FLASER scans in the log")
-    if not carmen.stamps_increasing:
-        # Same rewrite as ../shared/bench/noisy_odometry.py, so its reference TUM still lines up
-        warn(f"{log_path}: stamps are not strictly increasing; replaying them as t0 + i s")
-        carmen = carmen.with_steady_clock()
+    carmen = read_log(log_path, warn, max_range_m=max_range_m)
     with CairnClient(url, api_key=api_key) as client:
         return replay_log(client, carmen, session or default_session_name(log_path), config=config,
                           batch_size=batch_size, progress=not quiet, tum_path=tum_path,
                           map_path=map_path, flush_timeout_s=flush_timeout_s,
                           session_id=resume_session_id, odometry_source=odometry_source)
+
+
+def read_log(log_path: str | Path, warn: Callable[[str], None], max_range_m: float | None = None):
+    """A CARMEN log with at least one scan, on a steady clock if its stamps repeat or step back."""
+    carmen = read_carmen_log(log_path, max_range_m=max_range_m)
+    if not len(carmen):
+        raise UsageError(f"{log_path}: no FLASER scans in the log")
+    if not carmen.stamps_increasing:
+        # Same rewrite as ../shared/bench/noisy_odometry.py, so its reference TUM still lines up
+        warn(f"{log_path}: stamps are not strictly increasing; reading them as t0 + i s")
+        carmen = carmen.with_steady_clock()
+    return carmen
 
 
 def evaluate(ref_path: str | Path, est_paths: Sequence[str | Path], align: bool = True,
@@ -112,12 +118,7 @@ def consistency_of(scans_path: str | Path, named_paths, warn: Callable[[str], No
     from clients import evaluate as ev
     from clients.consistency import trajectory_consistency
 
-    carmen = read_carmen_log(scans_path)
-    if not len(carmen):
-        raise UsageError(f"--scans {scans_path}: no FLASER scans in the log")
-    if not carmen.stamps_increasing:   # as noisy_odometry.py and cairn replay do
-        warn(f"{scans_path}: stamps are not strictly increasing; reading them as t0 + i s")
-        carmen = carmen.with_steady_clock()
+    carmen = read_log(scans_path, warn)
     rows = []
     for name, path in named_paths:
         stamps, poses = ev.read_trajectory(path)
@@ -130,9 +131,9 @@ def format_consistency(scans_path: str | Path, rows: Sequence[dict[str, Any]]) -
     def cm(v):
         return "-" if v is None else f"{100 * v:.2f}"
 
-    name_w = max(len("trajectory"), *(len(r["name"]) for r in rows))
     from clients.consistency import MIN_PATH_M, RADIUS_M
 
+    name_w = max(len("trajectory"), *(len(r["name"]) for r in rows))
     lines = [f"map consistency: each return of {Path(scans_path).name} against the nearest return of another "
              f"pass (> {MIN_PATH_M:g} m along the path, within {RADIUS_M:g} m); smaller is more consistent",
              f"{'trajectory'.ljust(name_w)}  {'scans':>5}  {'compared':>15}  {'mean cm':>7}  {'median cm':>9}  "

@@ -29,13 +29,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from clients.carmen import CarmenLog
+from clients.evaluate import MAX_DT_S, nearest_in_time
 from frontends.errors import CairnError
-from frontends.scan import LaserScan
+from frontends.pose2d import transform_points
 
 MIN_PATH_M = 5.0       # returns of scans closer than this along the path are the same pass
 RADIUS_M = 0.3         # farther than this, two returns are not the same wall
 MAX_RANGE_M = 15.0     # far returns are sparse and carry the heading error the most
-MAX_DT_S = 0.005       # a scan takes the trajectory pose nearest in time, within this
 
 
 class ConsistencyError(CairnError):
@@ -71,9 +71,7 @@ def map_consistency(poses, points, min_path_m: float = MIN_PATH_M, radius_m: flo
     world, owner = [], []
     for i, (pose, pts) in enumerate(zip(poses, points)):
         pts = np.asarray(pts, float).reshape(-1, 2)
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        world.append(np.column_stack([pose[0] + c * pts[:, 0] - s * pts[:, 1],
-                                      pose[1] + s * pts[:, 0] + c * pts[:, 1]]))
+        world.append(transform_points(pose, pts))
         owner.append(np.full(len(pts), i))
     xy = np.concatenate(world) if world else np.zeros((0, 2))
     owner = np.concatenate(owner) if owner else np.zeros(0, int)
@@ -111,7 +109,8 @@ def trajectory_consistency(stamps, poses, carmen: CarmenLog, max_range_m: float 
                            min_path_m: float = MIN_PATH_M, radius_m: float = RADIUS_M) -> Consistency:
     """Consistency of a log's scans placed by a trajectory (stamps (n,) s, poses (n, 3) of the laser).
 
-    Each scan takes the pose nearest in time within MAX_DT_S; scans without one are left out.
+    Each scan takes the pose nearest in time within ``clients.evaluate.MAX_DT_S`` (as the
+    evaluation pairs poses); scans without one are left out.
     """
     stamps, poses = np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 3)
     order = np.argsort(stamps, kind="stable")
@@ -119,17 +118,9 @@ def trajectory_consistency(stamps, poses, carmen: CarmenLog, max_range_m: float 
     if not len(stamps) or not len(carmen):
         raise ConsistencyError("nothing to compare: the trajectory or the log is empty")
     scan_stamps = np.array([s.stamp for s in carmen])
-    right = np.clip(np.searchsorted(stamps, scan_stamps), 0, len(stamps) - 1)
-    left = np.clip(right - 1, 0, len(stamps) - 1)
-    nearest = np.where(np.abs(stamps[right] - scan_stamps) <= np.abs(stamps[left] - scan_stamps), right, left)
-    paired = np.flatnonzero(np.abs(stamps[nearest] - scan_stamps) <= MAX_DT_S)
+    paired, nearest = nearest_in_time(stamps, scan_stamps)
     if not paired.size:
         raise ConsistencyError(f"no scan of the log ({scan_stamps[0]:.3f}-{scan_stamps[-1]:.3f} s) has a "
                                f"trajectory pose within {MAX_DT_S * 1000:g} ms")
-    points = []
-    for i in paired:
-        s = carmen[int(i)]
-        scan = LaserScan(stamp=s.stamp, angle_min=s.angle_min, angle_increment=s.angle_increment,
-                         range_min=carmen.range_min_m, range_max=carmen.max_range_m, ranges=s.ranges)
-        points.append(scan.points(max_range_m=max_range_m))
-    return map_consistency(poses[nearest[paired]], points, min_path_m, radius_m)
+    points = [carmen.laser_scan(int(i)).points(max_range_m=max_range_m) for i in paired]
+    return map_consistency(poses[nearest], points, min_path_m, radius_m)

@@ -90,6 +90,21 @@ class Association:
         return len(self.stamps) / max(1, self.n_reference)
 
 
+def nearest_in_time(sorted_stamps, query_stamps, max_dt_s: float = MAX_DT_S) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (paired queries, their nearest sorted stamp) of the queries with a stamp within ``max_dt_s``.
+
+    ``sorted_stamps`` must be sorted and non-empty. On a tie the later stamp wins (as in score.py).
+    """
+    sorted_stamps, query_stamps = np.asarray(sorted_stamps, float), np.asarray(query_stamps, float)
+    # Nearest neighbour in a sorted array: the candidates either side of the insertion point
+    right = np.clip(np.searchsorted(sorted_stamps, query_stamps, side="left"), 0, len(sorted_stamps) - 1)
+    left = np.clip(right - 1, 0, len(sorted_stamps) - 1)
+    take_right = np.abs(sorted_stamps[right] - query_stamps) <= np.abs(sorted_stamps[left] - query_stamps)
+    nearest = np.where(take_right, right, left)
+    ok = np.flatnonzero(np.abs(sorted_stamps[nearest] - query_stamps) <= max_dt_s)
+    return ok, nearest[ok]
+
+
 def associate(ref_stamps, ref_poses, est_stamps, est_poses, max_dt_s: float = MAX_DT_S) -> Association:
     """Pair each reference pose with the nearest-in-time estimate pose within ``max_dt_s``.
 
@@ -99,13 +114,8 @@ def associate(ref_stamps, ref_poses, est_stamps, est_poses, max_dt_s: float = MA
     est_stamps, est_poses = _check("estimate", est_stamps, est_poses)
     if not len(est_stamps):
         return Association(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), len(ref_stamps))
-    # Nearest neighbour in a sorted array: the candidates either side of the insertion point
-    right = np.clip(np.searchsorted(est_stamps, ref_stamps, side="left"), 0, len(est_stamps) - 1)
-    left = np.clip(right - 1, 0, len(est_stamps) - 1)
-    take_right = np.abs(est_stamps[right] - ref_stamps) <= np.abs(est_stamps[left] - ref_stamps)
-    nearest = np.where(take_right, right, left)
-    ok = np.abs(est_stamps[nearest] - ref_stamps) <= max_dt_s
-    return Association(ref_stamps[ok], ref_poses[ok], est_poses[nearest[ok]], len(ref_stamps))
+    ok, nearest = nearest_in_time(est_stamps, ref_stamps, max_dt_s)
+    return Association(ref_stamps[ok], ref_poses[ok], est_poses[nearest], len(ref_stamps))
 
 
 def align_se2(ref_xy, est_xy) -> np.ndarray:

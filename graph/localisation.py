@@ -48,8 +48,6 @@ from graph.snapshot import Snapshot
 log = logging.getLogger(__name__)
 
 VOXEL_M = 0.05                 # the matched scan's downsampling cell
-SCAN_TO_SCAN_MIN_INLIERS = 0.15   # a scan-to-scan match below these is not used (ScanMatching's defaults)
-SCAN_TO_SCAN_MAX_RMSE_M = 0.08
 KEYFRAME_M, KEYFRAME_RAD = 0.25, 0.25   # scans kept for the session's own map rendering
 
 
@@ -266,7 +264,8 @@ class LocalisationPipeline:
             r = match(current.points, assemble_reference(np.zeros((1, 3)), [previous], 0.5 * VOXEL_M), delta, params)
         except DegenerateMatch:
             return delta, q
-        if r.inlier_ratio < SCAN_TO_SCAN_MIN_INLIERS or r.rmse_m > SCAN_TO_SCAN_MAX_RMSE_M:
+        gates = self.config.scan_matching     # the mapping pipeline's acceptance of a scan match
+        if r.inlier_ratio < gates.min_inlier_ratio or r.rmse_m > gates.max_rmse_m:
             return delta, q
         self.counters.scan_matches += 1
         fused = covariance_intersection(delta, inverse_psd(q), r.pose, r.information / self.cfg.covariance_inflation,
