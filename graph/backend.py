@@ -38,7 +38,16 @@ def gaussian_from_information(information: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Information(info)
 
 
+def _gaussian_between(rec: FactorRecord) -> gtsam.BetweenFactorPose2:
+    """A record's relative-pose factor without its robust kernel."""
+    return gtsam.BetweenFactorPose2(X(rec.i), X(rec.j), gtsam.Pose2(*map(float, rec.measurement)),
+                                    gaussian_from_information(rec.information))
+
+
 BATCH_MAX_ITERATIONS = 50
+# GNC's continuation step (GTSAM's default 1.4): on Intel and ACES, 4 reaches the same inlier sets
+# in 60 % of the time
+GNC_MU_STEP = 4.0
 
 
 def gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int = 50,
@@ -82,6 +91,9 @@ class PoseGraph:
         self._new_values = gtsam.Values()
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._records: list[FactorRecord] = []
+        self._record_factors: list[gtsam.NonlinearFactor] = []   # the factor of each record
+        self._other_factors: list[gtsam.NonlinearFactor] = []    # prior, lines, spots
+        self._retracted: list[tuple[FactorRecord, gtsam.NonlinearFactor]] = []   # loops out of the graph
         self._prior: tuple[np.ndarray, np.ndarray] | None = None
         self._n = 0
         self._cauchy_scale = cauchy_scale
@@ -112,6 +124,8 @@ class PoseGraph:
         f = gtsam.PriorFactorPose2(X(0), p, noise)
         self._new_factors.add(f)
         self._all_factors.add(f)
+        self._other_factors.append(f)
+        self._prior_factor = f
         self._new_values.insert(X(0), p)
         self._prior = (np.asarray(pose, float), np.asarray(sigmas, float))
         self._n = 1
@@ -135,6 +149,7 @@ class PoseGraph:
         self._new_factors.add(f)
         self._all_factors.add(f)
         self._records.append(FactorRecord(i, j, np.asarray(measurement, float), info, kind, robust))
+        self._record_factors.append(f)
 
     def add_line_landmark(self, k: int, initial) -> None:
         """A line landmark L(k): map-frame (ρ m, α rad) with its initial estimate."""
@@ -150,6 +165,7 @@ class PoseGraph:
         self._python_factors = True
         self._new_factors.add(f)
         self._all_factors.add(f)
+        self._other_factors.append(f)
         self.line_factors += 1
 
     def add_factor(self, factor: gtsam.NonlinearFactor) -> None:
@@ -157,6 +173,7 @@ class PoseGraph:
         self._python_factors |= isinstance(factor, gtsam.CustomFactor)
         self._new_factors.add(factor)
         self._all_factors.add(factor)
+        self._other_factors.append(factor)
 
     @staticmethod
     def pose_key(i: int) -> int:
@@ -185,8 +202,9 @@ class PoseGraph:
         self.optimise_s += dt
         self.last_update_ms = 1e3 * dt
 
-    def reoptimise_batch(self) -> None:
-        """Levenberg-Marquardt over the whole graph from the current estimate, then restart iSAM2 on it.
+    def reoptimise_batch(self, start: gtsam.Values | None = None) -> None:
+        """Levenberg-Marquardt over the whole graph from the current estimate (or ``start``), then
+        restart iSAM2 on it.
 
         Used when a loop closure lands: iSAM2's incremental relinearisation can
         lag behind a large correction.
@@ -194,17 +212,97 @@ class PoseGraph:
         if self._new_factors.size():
             self.update()
         t0 = time.perf_counter()
+        start = self._estimate if start is None else start
         if self._python_factors:
-            result = gauss_newton(self._all_factors, self._estimate, BATCH_MAX_ITERATIONS)
+            result = gauss_newton(self._all_factors, start, BATCH_MAX_ITERATIONS)
         else:
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(BATCH_MAX_ITERATIONS)
-            result = gtsam.LevenbergMarquardtOptimizer(self._all_factors, self._estimate, params).optimize()
+            result = gtsam.LevenbergMarquardtOptimizer(self._all_factors, start, params).optimize()
         self._isam = gtsam.ISAM2(self._params)
         self._isam.update(self._all_factors, result)
         self._estimate = self._isam.calculateEstimate()
         self.batch_optimisations += 1
         self.optimise_s += time.perf_counter() - t0
+
+    def loop_chi2(self) -> dict[tuple[int, int], float]:
+        """{(i, j): squared Mahalanobis residual at the current estimate} of every loop closure."""
+        out = {}
+        for rec, f in zip(self._records, self._record_factors):
+            if rec.kind == "loop":
+                r = np.asarray(f.unwhitenedError(self._estimate))
+                out[(rec.i, rec.j)] = float(r @ rec.information @ r)
+        return out
+
+    def retracted_loops(self) -> list[tuple[int, int]]:
+        """(i, j) of the loop closures out of the graph (``retract_outlier_loops``)."""
+        return [(rec.i, rec.j) for rec, _ in self._retracted]
+
+    def retract_outlier_loops(self, inlier_chi2: float) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+        """Take out the loop closures the rest of the graph contradicts; put back those it now supports.
+
+        Graduated non-convexity (Yang et al. 2020) with the truncated-least-squares loss over
+        the pose graph: the prior and the sequential edges are known inliers; every loop ever
+        accepted, in the graph or retracted before, is Gaussian. GNC needs no good starting
+        point, so a wrong loop that bent the estimate is found once enough right ones
+        contradict it, which the loops' Cauchy kernels alone cannot undo from inside the
+        basin the wrong loop made; and since retracted loops keep their vote, right loops
+        that arrived one at a time against two wrong ones win once they outnumber them.
+        A loop whose residual at GNC's optimum stays beyond ``inlier_chi2`` (weight < 0.5)
+        is out of the graph, the rest in; the whole graph is then re-optimised from GNC's
+        poses (also when nothing changed, if they lie in a better basin).
+        Returns (retracted, reinstated) loops as (i, j).
+        """
+        if self._new_factors.size():
+            self.update()
+        active = [n for n, rec in enumerate(self._records) if rec.kind == "loop"]
+        if not active and not self._retracted:
+            return [], []
+        t0 = time.perf_counter()
+        poses = gtsam.NonlinearFactorGraph()
+        poses.add(self._prior_factor)
+        known = [0]
+        candidates = [(rec, f) for rec, f in zip(self._records, self._record_factors) if rec.kind == "loop"]
+        candidates += self._retracted
+        for rec in self._records:
+            if rec.kind != "loop":
+                poses.add(_gaussian_between(rec))
+                known.append(poses.size() - 1)
+        first_loop = poses.size()
+        for rec, _ in candidates:
+            poses.add(_gaussian_between(rec))
+        start = gtsam.Values()
+        for i in range(self._n):
+            start.insert(X(i), self._estimate.atPose2(X(i)))
+        params = gtsam.GncLMParams()
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setKnownInliers(known)
+        params.setLambdaStep(GNC_MU_STEP)
+        gnc = gtsam.GncLMOptimizer(poses, start, params)
+        gnc.setInlierCostThresholds(0.5 * inlier_chi2)         # a factor's error is half its chi2
+        result = gnc.optimize()
+        inlier = np.asarray(gnc.getWeights())[first_loop:] >= 0.5
+        self.optimise_s += time.perf_counter() - t0
+        n_active = len(active)
+        retracted = [(c[0].i, c[0].j) for c, ok in zip(candidates[:n_active], inlier[:n_active]) if not ok]
+        reinstated = [(c[0].i, c[0].j) for c, ok in zip(candidates[n_active:], inlier[n_active:]) if ok]
+        if retracted or reinstated:
+            kept = [(rec, f) for rec, f in zip(self._records, self._record_factors) if rec.kind != "loop"]
+            kept += [c for c, ok in zip(candidates, inlier) if ok]
+            self._retracted = [c for c, ok in zip(candidates, inlier) if not ok]
+            self._records = [rec for rec, _ in kept]
+            self._record_factors = [f for _, f in kept]
+            self._all_factors = gtsam.NonlinearFactorGraph()
+            for f in self._other_factors + self._record_factors:
+                self._all_factors.add(f)
+        start = gtsam.Values(self._estimate)
+        for i in range(self._n):
+            start.update(X(i), result.atPose2(X(i)))
+        if retracted or reinstated or self._all_factors.error(start) < self._all_factors.error(self._estimate):
+            self.reoptimise_batch(start)
+        if retracted or reinstated:
+            log.info("loop closures the graph contradicts: %s retracted, %s reinstated", retracted, reinstated)
+        return retracted, reinstated
 
     def pose(self, i: int) -> np.ndarray:
         p = self._estimate.atPose2(X(i))

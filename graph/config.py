@@ -130,6 +130,9 @@ class LoopClosure(_Strict):
     consistency_m: float = Field(0.3, gt=0, description="two loops agree when their cycle closes within this")
     consistency_rad: float = Field(0.08, gt=0)
     gate_chi2: float = Field(16.3, gt=0, description="Mahalanobis gate for a loop agreeing with the estimate")
+    retract_outliers: bool = Field(
+        True, description="when a loop's residual leaves the gate, find the loops the graph contradicts "
+                          "(graduated non-convexity) and take them out")
     cauchy_scale: float = Field(1.0, gt=0, description="robust kernel width, in sigmas")
     batch_after_m: float = Field(0.5, gt=0, description="a loop correcting more than this triggers a batch re-optimisation")
     batch_after_rad: float = Field(0.1, gt=0)

@@ -56,6 +56,7 @@ class LoopCounters:
     ill_conditioned: int = 0
     pending: int = 0
     corridor: int = 0         # verified matches kept without their along-track part
+    retracted: int = 0        # accepted, then out of the graph: the rest of the graph contradicts them
 
 
 class LoopCloser:
@@ -266,6 +267,12 @@ class LoopCloser:
                         between(poses[b.j], poses[a.j]))
         return bool(np.hypot(cycle[0], cycle[1]) <= self.cfg.consistency_m
                     and abs(cycle[2]) <= self.cfg.consistency_rad)
+
+    def retracted(self, removed: list[tuple[int, int]], reinstated: list[tuple[int, int]]) -> None:
+        """Loops (j, k) the graph has taken out (no longer a shortcut for uncertainty) or put back."""
+        self.counters.retracted += len(removed) - len(reinstated)
+        if self._last is not None and (self._last.j, self._last.k) in removed:
+            self._last = None
 
     def _accept(self, loops: list[LoopMatch]) -> list[LoopMatch]:
         self.counters.accepted += len(loops)

@@ -94,6 +94,7 @@ class SlamPipeline:
         self._spot_records: list[SpotRecord] = []
         self._scan_odom: list[np.ndarray] = []   # odometry pose at each processed scan, for spot offsets
         self._refined = 0                         # keyframes before this one have been refined
+        self._examined_conflicts: set[tuple[int, int]] = set()   # loops in conflict that GNC kept
         self._refinement_constraints = 0
         self._version = 0
         self.counters = _Counters()
@@ -274,7 +275,20 @@ class SlamPipeline:
             self._graph.reoptimise_batch()
         else:
             self._graph.update(extra_iterations=2)
+        self._retract_contradicted_loops()
         self.counters.timings_s["optimisation"] += time.perf_counter() - t0
+
+    def _retract_contradicted_loops(self) -> None:
+        """A loop newly outside the gate at the optimum is a conflict: let GNC say which loops are wrong."""
+        lc = self.config.loop_closure
+        if not lc.retract_outliers:
+            return
+        conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > lc.gate_chi2}
+        if conflicts <= self._examined_conflicts:
+            return
+        removed, reinstated = self._graph.retract_outlier_loops(lc.gate_chi2)
+        self._loops.retracted(removed, reinstated)
+        self._examined_conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > lc.gate_chi2}
 
     def _observe_lines(self, node: int, base2map: np.ndarray, points_laser: np.ndarray,
                        angle_increment: float) -> None:

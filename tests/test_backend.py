@@ -31,7 +31,7 @@ def noisy_odometry(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return inc + rng.normal(0.0, 1.0, inc.shape) * SIGMAS + np.array([0.0, 0.0, 0.02])
 
 
-def chain_graph(increments: np.ndarray) -> tuple[PoseGraph, np.ndarray]:
+def chain_graph(increments: np.ndarray, step_info: np.ndarray = STEP_INFO) -> tuple[PoseGraph, np.ndarray]:
     """Graph of dead-reckoned keyframes joined by the increments; returns it and the dead reckoning."""
     graph = PoseGraph()
     dead = [np.zeros(3)]
@@ -39,7 +39,7 @@ def chain_graph(increments: np.ndarray) -> tuple[PoseGraph, np.ndarray]:
     for inc in increments:
         dead.append(compose(dead[-1], inc))
         j = graph.add_next(dead[-1])
-        graph.add_between(j - 1, j, inc, STEP_INFO, "odometry")
+        graph.add_between(j - 1, j, inc, step_info, "odometry")
         graph.update()
     return graph, np.array(dead)
 
@@ -184,3 +184,45 @@ def test_gauss_newton_reaches_levenberg_marquardts_optimum_with_python_factors(c
                     for i in range(n + 1)])
     np.testing.assert_allclose(got, expected, atol=1e-4)
     assert g.error(result) < 1e-3 * g.error(init)
+
+
+def two_laps_with_loops(rng: np.random.Generator, wrong_first: int, right: int):
+    """Two laps of the square; lap 2's poses 1.. loop back to lap 1's. The first ``wrong_first``
+    loops are look-alikes 0.6 m off along the side; the next ``right`` ones are true. After each
+    loop the graph is asked which loops it contradicts (as the pipeline does). Returns the graph,
+    the truth, and the (i, j) of the wrong and of the right loops."""
+    lap = square_loop()
+    truth = np.concatenate([lap, lap[1:]])
+    # scan-matched steps: 2 cm and 0.3 degrees
+    sigmas = np.array([0.02, 0.02, np.radians(0.3)])
+    inc = between(truth[:-1], truth[1:])
+    graph, _ = chain_graph(inc + rng.normal(0.0, 1.0, inc.shape) * sigmas, np.diag(1.0 / sigmas ** 2))
+    n = lap.shape[0] - 1                                  # poses per lap
+    wrong, right_loops = [], []
+    for k in range(1, 1 + wrong_first + right):
+        i, j = k, n + k
+        measured = between(truth[i], truth[j])
+        if k <= wrong_first:
+            measured = measured + np.array([0.6, 0.0, 0.0])
+            wrong.append((i, j))
+        else:
+            right_loops.append((i, j))
+        graph.add_between(i, j, measured, LOOP_INFO, "loop", robust=True)
+        graph.update(extra_iterations=2)
+        graph.retract_outlier_loops(inlier_chi2=16.3)
+    return graph, truth, wrong, right_loops
+
+
+def test_look_alike_loops_that_bent_the_map_are_retracted_once_right_ones_outnumber_them():
+    graph, truth, wrong, right = two_laps_with_loops(np.random.default_rng(1), wrong_first=2, right=6)
+    in_graph = {(r.i, r.j) for r in graph.records if r.kind == "loop"}
+    assert in_graph == set(right)          # the wrong ones are out; right ones retracted early are back
+    assert sorted(graph.retracted_loops()) == wrong
+    errors = np.hypot(*(graph.poses()[:, :2] - truth[:, :2]).T)
+    assert errors.max() < 0.15            # the chain noise of 2 cm a step over the unlooped part
+
+
+def test_without_contradiction_every_loop_stays():
+    graph, _, _, right = two_laps_with_loops(np.random.default_rng(1), wrong_first=0, right=6)
+    assert {(r.i, r.j) for r in graph.records if r.kind == "loop"} == set(right)
+    assert graph.retracted_loops() == []
