@@ -45,9 +45,6 @@ def _gaussian_between(rec: FactorRecord) -> gtsam.BetweenFactorPose2:
 
 
 BATCH_MAX_ITERATIONS = 50
-# GNC's continuation step (GTSAM's default 1.4): on Intel and ACES, 4 reaches the same inlier sets
-# in 60 % of the time
-GNC_MU_STEP = 4.0
 
 
 def gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int = 50,
@@ -277,7 +274,6 @@ class PoseGraph:
         params = gtsam.GncLMParams()
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known)
-        params.setLambdaStep(GNC_MU_STEP)
         gnc = gtsam.GncLMOptimizer(poses, start, params)
         gnc.setInlierCostThresholds(0.5 * inlier_chi2)         # a factor's error is half its chi2
         result = gnc.optimize()

@@ -133,6 +133,7 @@ class LoopClosure(_Strict):
     retract_outliers: bool = Field(
         True, description="when a loop's residual leaves the gate, find the loops the graph contradicts "
                           "(graduated non-convexity) and take them out")
+    retract_every: int = Field(10, ge=1, description="keyframes between two such looks while mapping")
     cauchy_scale: float = Field(1.0, gt=0, description="robust kernel width, in sigmas")
     batch_after_m: float = Field(0.5, gt=0, description="a loop correcting more than this triggers a batch re-optimisation")
     batch_after_rad: float = Field(0.1, gt=0)

@@ -95,6 +95,7 @@ class SlamPipeline:
         self._scan_odom: list[np.ndarray] = []   # odometry pose at each processed scan, for spot offsets
         self._refined = 0                         # keyframes before this one have been refined
         self._examined_conflicts: set[tuple[int, int]] = set()   # loops in conflict that GNC kept
+        self._last_retraction = -10**9                            # keyframe count at the last look
         self._refinement_constraints = 0
         self._version = 0
         self.counters = _Counters()
@@ -278,14 +279,18 @@ class SlamPipeline:
         self._retract_contradicted_loops()
         self.counters.timings_s["optimisation"] += time.perf_counter() - t0
 
-    def _retract_contradicted_loops(self) -> None:
-        """A loop newly outside the gate at the optimum is a conflict: let GNC say which loops are wrong."""
+    def _retract_contradicted_loops(self, paced: bool = True) -> None:
+        """A loop newly outside the gate at the optimum is a conflict: let GNC say which loops are wrong.
+
+        Paced to one look per ``loop_closure.retract_every`` keyframes while mapping (a conflict
+        waits for the next look, or for the session to settle)."""
         lc = self.config.loop_closure
-        if not lc.retract_outliers:
+        if not lc.retract_outliers or (paced and len(self._keyframes) - self._last_retraction < lc.retract_every):
             return
         conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > lc.gate_chi2}
         if conflicts <= self._examined_conflicts:
             return
+        self._last_retraction = len(self._keyframes)
         removed, reinstated = self._graph.retract_outlier_loops(lc.gate_chi2)
         self._loops.retracted(removed, reinstated)
         self._examined_conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > lc.gate_chi2}
@@ -337,7 +342,11 @@ class SlamPipeline:
                                              (lc.floor_sigma_rho_m, lc.floor_sigma_alpha_rad), lc.huber_scale)
 
     def settle(self) -> None:
-        """The session is idle: refine the map if the config asks (graph.refinement), keyframes not yet refined."""
+        """The session is idle: settle loop conflicts left waiting; refine the map if the config asks
+        (graph.refinement), keyframes not yet refined."""
+        t0 = time.perf_counter()
+        self._retract_contradicted_loops(paced=False)
+        self.counters.timings_s["optimisation"] += time.perf_counter() - t0
         cfg = self.config.refinement
         if not cfg.enabled or len(self._keyframes) <= self._refined:
             return
