@@ -252,15 +252,15 @@ class PoseGraph:
         """
         if self._new_factors.size():
             self.update()
-        active = [n for n, rec in enumerate(self._records) if rec.kind == "loop"]
-        if not active and not self._retracted:
+        candidates = [(rec, f) for rec, f in zip(self._records, self._record_factors) if rec.kind == "loop"]
+        n_active = len(candidates)
+        candidates += self._retracted
+        if not candidates:
             return [], []
         t0 = time.perf_counter()
         poses = gtsam.NonlinearFactorGraph()
         poses.add(self._prior_factor)
         known = [0]
-        candidates = [(rec, f) for rec, f in zip(self._records, self._record_factors) if rec.kind == "loop"]
-        candidates += self._retracted
         for rec in self._records:
             if rec.kind != "loop":
                 poses.add(_gaussian_between(rec))
@@ -279,7 +279,6 @@ class PoseGraph:
         result = gnc.optimize()
         inlier = np.asarray(gnc.getWeights())[first_loop:] >= 0.5
         self.optimise_s += time.perf_counter() - t0
-        n_active = len(active)
         retracted = [(c[0].i, c[0].j) for c, ok in zip(candidates[:n_active], inlier[:n_active]) if not ok]
         reinstated = [(c[0].i, c[0].j) for c, ok in zip(candidates[n_active:], inlier[n_active:]) if ok]
         if retracted or reinstated:
