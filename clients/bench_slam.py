@@ -71,6 +71,7 @@ class SlamRun:
     wall_s: float
     est_path: Path
     status: dict = field(repr=False)
+    budget: tuple = ()           # clients.error_budget rows, when asked for
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,7 @@ class RunResult:
     loops: dict[str, int]
     split_s: dict[str, float]    # scan_matching, loop_search, optimisation, refinement, other
     lines: dict[str, int] = field(default_factory=dict)   # line landmarks and pose–line factors
+    budget: tuple = ()           # clients.error_budget rows, when asked for
 
     @property
     def scans_per_s(self) -> float:
@@ -94,7 +96,8 @@ class RunResult:
                 "log": str(self.case.log_path), "reference": str(self.case.ref_path),
                 "scans": self.scans, "wall_s": round(self.wall_s, 3),
                 "scans_per_s": round(self.scans_per_s, 2), "scores": self.scores,
-                "loop_closures": self.loops, "lines": self.lines, "time_split_s": self.split_s}
+                "loop_closures": self.loops, "lines": self.lines, "time_split_s": self.split_s,
+                **({"error_budget": [r.as_dict() for r in self.budget]} if self.budget else {})}
 
 
 # -- making cases ----------------------------------------------------------------
@@ -190,9 +193,13 @@ def feed_log(pipeline, carmen: CarmenLog) -> None:
         pipeline.add_scan(carmen.laser_scan(i))
 
 
-def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, Any] | None = None) -> SlamRun:
+def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, Any] | None = None,
+                      budget_reference: Path | None = None) -> SlamRun:
     """Feed the log to a fresh pipeline (odometry, then the scan, per record), settle it as the
-    server does once the session is idle (map refinement, when configured); write the estimate."""
+    server does once the session is idle (map refinement, when configured); write the estimate.
+
+    ``budget_reference``: a TUM reference to draw the run's error budget against
+    (:mod:`clients.error_budget`; after the timed replay)."""
     # Imported here: gtsam loads only for this command
     from graph.config import SessionConfig
     from graph.exports import write_tum_trajectory
@@ -206,7 +213,14 @@ def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, An
     snapshot = pipeline.snapshot()
     wall_s = time.perf_counter() - t0
     write_tum_trajectory(est_path, snapshot.stamps, snapshot.poses)
-    return SlamRun(len(carmen), wall_s, est_path, pipeline.status())
+    budget = ()
+    if budget_reference is not None:
+        from clients.error_budget import error_budget
+        from clients.evaluate import read_trajectory
+
+        budget = tuple(error_budget(snapshot, *read_trajectory(budget_reference),
+                                    cauchy_scale=session_config.loop_closure.cauchy_scale))
+    return SlamRun(len(carmen), wall_s, est_path, pipeline.status(), budget)
 
 
 def replay_over_http(carmen: CarmenLog, est_path: Path, url: str, session_name: str,
@@ -227,13 +241,14 @@ class _Job:
     config: dict | None
     via_http: str | None
     max_scans: int | None
+    budget: bool = False
 
 
 def _replay(job: _Job) -> SlamRun:
     carmen = load_log(job.case.log_path, job.max_scans)
     if job.via_http:
         return replay_over_http(carmen, job.est_path, job.via_http, f"bench-{job.case.name}", job.config)
-    return replay_in_process(carmen, job.est_path, job.config)
+    return replay_in_process(carmen, job.est_path, job.config, job.case.ref_path if job.budget else None)
 
 
 def time_split(status: Mapping[str, Any], wall_s: float) -> dict[str, float]:
@@ -248,15 +263,18 @@ def time_split(status: Mapping[str, Any], wall_s: float) -> dict[str, float]:
 
 def run_bench(cases: Sequence[BenchCase], out_dir: Path, scorer: Scorer, *,
               config: Mapping[str, Any] | None = None, via_http: str | None = None,
-              max_scans: int | None = None, jobs: int = 1,
+              max_scans: int | None = None, jobs: int = 1, budget: bool = False,
               on_result: Callable[[RunResult], None] = lambda r: None) -> list[RunResult]:
     """Replay every case (``jobs`` at a time, in worker processes), score each estimate.
 
     Estimates go to ``out_dir/{case}.est.tum``; ``on_result`` sees each scored run in case order.
+    ``budget``: also each run's error budget (in-process replays only).
     """
+    if budget and via_http:
+        raise BenchError("an error budget needs the pose graph: replay in-process (no via_http)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    todo = [_Job(c, out_dir / f"{c.name}.est.tum", dict(config) if config else None, via_http, max_scans)
+    todo = [_Job(c, out_dir / f"{c.name}.est.tum", dict(config) if config else None, via_http, max_scans, budget)
             for c in cases]
     results = []
     with _executor(jobs) as pool:
@@ -265,7 +283,8 @@ def run_bench(cases: Sequence[BenchCase], out_dir: Path, scorer: Scorer, *,
             if status.get("scans_processed", run.scans) != run.scans:
                 log.warning("%s: %s of %d scans processed", job.case.name, status.get("scans_processed"), run.scans)
             result = RunResult(job.case, run.scans, run.wall_s, scorer(job.case.ref_path, run.est_path),
-                               _loop_counts(status), time_split(status, run.wall_s), _line_counts(status))
+                               _loop_counts(status), time_split(status, run.wall_s), _line_counts(status),
+                               run.budget)
             on_result(result)
             results.append(result)
     return results
@@ -395,19 +414,21 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
                levels: Sequence[str] = LEVELS, seeds: Sequence[int] = SEEDS,
                config: Mapping[str, Any] | None = None, via_http: str | None = None,
                out_dir: str | Path = "bench-out", jobs: int = 1, max_scans: int | None = None,
-               consistency: bool = False, emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
+               consistency: bool = False, budget: bool = False,
+               emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
     """Make the noisy logs, replay and score every (building, level, seed); the report's JSON object.
 
     ``emit`` receives the table as it grows (header, one row per run, then the summary).
     ``consistency``: also the map consistency of each estimate and of its reference
-    (:mod:`clients.consistency`), a figure that needs no reference.
+    (:mod:`clients.consistency`), a figure that needs no reference. ``budget``: also each
+    run's error budget (:mod:`clients.error_budget`), printed after the summary.
     """
     shared = check_shared_dir(shared)
     out_dir = Path(out_dir)
     cases = [make_noisy_case(shared, b, lv, s, out_dir) for b in buildings for lv in levels for s in seeds]
     emit(table_header())
     results = run_bench(cases, out_dir, referee_scorer(shared), config=config, via_http=via_http,
-                        max_scans=max_scans, jobs=jobs, on_result=lambda r: emit(table_row(r)))
+                        max_scans=max_scans, jobs=jobs, budget=budget, on_result=lambda r: emit(table_row(r)))
     report = report_dict(results, {"shared": str(shared), "out": str(out_dir), "config": config,
                                    "via_http": via_http, "jobs": jobs, "max_scans": max_scans,
                                    "scorer": "shared/bench/score.py"})
@@ -417,6 +438,12 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
         report["consistency"] = consistency_rows(results, out_dir, max_scans)
         emit("")
         emit(format_consistency_rows(report["consistency"]))
+    if budget:
+        from clients.error_budget import format_budget
+
+        for r in results:
+            emit("")
+            emit(format_budget(r.case.name, r.budget))
     emit(timing_note(jobs))
     return report
 

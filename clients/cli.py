@@ -211,7 +211,7 @@ def _bench_slam_command(args: argparse.Namespace) -> int:
     report = bench_slam(shared=args.shared, buildings=args.buildings, levels=args.levels, seeds=args.seeds,
                         config=parse_config(args.config), via_http=args.via_http, out_dir=args.out,
                         jobs=args.jobs, max_scans=args.max_scans, consistency=args.consistency,
-                        emit=lambda line: print(line, flush=True))
+                        budget=args.budget, emit=lambda line: print(line, flush=True))
     print(json.dumps(report))
     return 0
 
@@ -302,6 +302,10 @@ def _add_bench_commands(commands) -> None:
     p.add_argument("--consistency", action="store_true",
                    help="also each estimate's and each reference's map consistency (needs no reference; "
                         "about a second per run)")
+    p.add_argument("--budget", action="store_true",
+                   help="also each run's error budget: its pose graph re-solved with loops, sequential edges "
+                        "or one of their components taken from the reference, to show which measurements "
+                        "hold the error (in-process only)")
     p.set_defaults(run=_bench_slam_command)
     p = benches.add_parser(
         "pso", help="seed 000 Fig. 6: PSO vs a local optimiser aligning 2, 4 and 7 segments to a line map",
