@@ -1,9 +1,12 @@
 """SlamPipeline end to end on simulated drives: accuracy, loop closure, modes, determinism, ordering."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+import graph.loops
 from clients.sim import l_shaped_floor, simulate_run
 from frontends.pose2d import wrap_angle
 from graph.config import FusionMode, SessionConfig
@@ -65,6 +68,45 @@ def test_revisit_closes_a_loop(ci_pipeline):
     loops = ci_pipeline.status()["loop_closures"]
     assert loops["accepted"] > 0
     assert any(e.kind == "loop" for e in ci_pipeline.snapshot().edges)
+
+
+def run_with_a_wrong_first_loop(run, monkeypatch, retract_every: int):
+    """The run, its first verified loop closure 0.4 m off sideways (within the gate: accepted at once).
+
+    Returns the pipeline, unsettled, and that loop's (j, k)."""
+    verify, wrong = graph.loops.LoopCloser._verify, []
+
+    def faulty(self, *args, **kwargs):
+        found = verify(self, *args, **kwargs)
+        if found is not None and not wrong:
+            wrong.append((found.j, found.k))
+            found = replace(found, measurement=found.measurement + np.array([0.0, 0.4, 0.0]))
+        return found
+
+    monkeypatch.setattr(graph.loops.LoopCloser, "_verify", faulty)
+    pipeline = SlamPipeline(SessionConfig.model_validate({"loop_closure": {"retract_every": retract_every}}))
+    feed_run(pipeline, run)
+    return pipeline, wrong[0]
+
+
+def loop_pairs(pipeline) -> set[tuple[int, int]]:
+    return {(e.i, e.j) for e in pipeline.snapshot().edges if e.kind == "loop"}
+
+
+def test_a_wrong_loop_leaves_the_graph_while_mapping(run, monkeypatch):
+    # The right loops of the revisit contradict it; GNC looks every retract_every keyframes
+    pipeline, wrong = run_with_a_wrong_first_loop(run, monkeypatch, retract_every=10)
+    assert pipeline.status()["loop_closures"]["retracted"] == 1
+    assert wrong not in loop_pairs(pipeline) and len(loop_pairs(pipeline)) > 3
+
+
+def test_a_conflict_left_waiting_is_settled_when_the_session_goes_idle(run, monkeypatch):
+    # Looks paced out of the whole drive: the wrong loop stays until the session settles
+    pipeline, wrong = run_with_a_wrong_first_loop(run, monkeypatch, retract_every=10 ** 6)
+    assert pipeline.status()["loop_closures"]["retracted"] == 0 and wrong in loop_pairs(pipeline)
+    pipeline.settle()
+    assert pipeline.status()["loop_closures"]["retracted"] == 1 and wrong not in loop_pairs(pipeline)
+    assert position_errors(pipeline.snapshot().poses, run.true_poses).max() < 0.1
 
 
 def test_headings_are_accurate(run, ci_pipeline):
