@@ -151,9 +151,8 @@ def format_budget(name: str, rows: Sequence[BudgetRow]) -> str:
     base = next((r.ate_rmse_m for r in rows if r.name == "re-solved"), rows[0].ate_rmse_m)
     out = [f"error budget {name}: keyframe ATE with one class of measurements taken from the reference",
            f"{'measurements from the reference':32s} {'edges':>6s} {'ate_rmse':>9s} {'change':>8s}"]
+    unchanged = {"estimate": "none (the estimate)", "re-solved": "none (re-solved)"}
     for r in rows:
-        change = "" if r.name in ("estimate", "re-solved") else f"{r.ate_rmse_m - base:+.4f}"
-        label = "none (the estimate)" if r.name == "estimate" else ("none (re-solved)" if r.name == "re-solved"
-                                                                     else r.name)
-        out.append(f"{label:32s} {r.replaced:6d} {r.ate_rmse_m:9.4f} {change:>8s}")
+        change = "" if r.name in unchanged else f"{r.ate_rmse_m - base:+.4f}"
+        out.append(f"{unchanged.get(r.name, r.name):32s} {r.replaced:6d} {r.ate_rmse_m:9.4f} {change:>8s}")
     return "\n".join(out)
