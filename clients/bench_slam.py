@@ -121,7 +121,7 @@ def make_noisy_case(shared: Path, building: str, level: str, seed: int, out_dir:
     """The noisy log and reference of one (building, level, seed), made by noisy_odometry.py unless cached."""
     source = shared / "data" / "carmen" / f"{building}-corrected.log.gz"
     if not source.is_file():
-        known = sorted(p.name.removesuffix("-corrected.log.gz") for p in (shared / "data" / "carmen").glob("*-corrected.log.gz"))
+        known = sorted(p.name.removesuffix("-corrected.log.gz") for p in source.parent.glob("*-corrected.log.gz"))
         raise BenchError(f"no log for building {building!r} in {source.parent} (have: {', '.join(known)})")
     case = BenchCase(building, level, seed, out_dir / f"{building}-{level}-{seed}.log",
                      out_dir / f"{building}-{level}-{seed}.tum")
