@@ -7,7 +7,7 @@ estimate as the starting point) with one class of measurements at a time replace
 what the reference says they should have measured, covariances unchanged, and scores
 each solution against the reference:
 
-- ``loops``: the loop closures;
+- ``loops``: the constraints between passes: loop closures, and map refinement's when it ran;
 - ``sequential``: the edges between consecutive keyframes, whole or one component at
   a time -- along-track (x of the earlier keyframe's frame), cross-track (y), heading;
 - ``sequential beyond 3σ``: only the edges whose error against the reference is
@@ -35,6 +35,7 @@ from frontends.pose2d import between, wrap_angle
 from graph.snapshot import Snapshot
 
 GROSS_CHI2 = 11.34     # 99 % of χ² with 3 degrees of freedom
+SEQUENTIAL_KINDS = frozenset({"odometry", "scan", "fused"})   # edges between consecutive keyframes
 
 
 class BudgetError(CairnError):
@@ -58,7 +59,7 @@ _Rule = Callable[[object, np.ndarray], "np.ndarray | None"]
 
 
 def _sequential(edge) -> bool:
-    return edge.kind != "loop"
+    return edge.kind in SEQUENTIAL_KINDS
 
 
 def _component(k: int) -> _Rule:
@@ -81,7 +82,7 @@ def _gross(edge, truth):
 
 RULES: tuple[tuple[str, _Rule | None], ...] = (
     ("re-solved", None),
-    ("loops", lambda e, t: t if e.kind == "loop" else None),
+    ("loops", lambda e, t: None if _sequential(e) else t),
     ("sequential", lambda e, t: t if _sequential(e) else None),
     ("sequential along-track", _component(0)),
     ("sequential cross-track", _component(1)),

@@ -19,7 +19,7 @@ class Edge:
     j: int
     measurement: np.ndarray   # (3,) pose of j in i: x, y (m), theta (rad)
     information: np.ndarray   # (3, 3) inverse covariance in (x, y, theta)
-    kind: str                 # "odometry" | "scan" | "fused" | "loop"
+    kind: str                 # "odometry" | "scan" | "fused" | "loop" | "refinement"
 
 
 @dataclass(frozen=True)

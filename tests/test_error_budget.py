@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -71,6 +72,17 @@ def test_one_gross_edge_is_found_beyond_three_sigma():
     assert rows["sequential along-track"].ate_rmse_m > 0.05
     table = format_budget("square", list(rows.values()))
     assert "sequential beyond 3σ" in table and table.splitlines()[0].startswith("error budget square")
+
+
+def test_map_refinement_constraints_count_with_the_loops_not_the_sequential_edges():
+    truth = square_drive()
+    snapshot = snapshot_of(truth, [0.03, 0.0, 0.0], [(0, 39)])
+    refined = Edge(5, 35, between(truth[5], truth[35]) + np.array([0.0, 0.3, 0.0]), INFO, "refinement")
+    snapshot = replace(snapshot, edges=snapshot.edges + (refined,))
+    rows = by_name(error_budget(snapshot, np.arange(len(truth), dtype=float), truth))
+    assert rows["loops"].replaced == 2
+    assert rows["sequential"].replaced == rows["sequential along-track"].replaced == len(truth) - 1
+    assert rows["sequential"].ate_rmse_m > 0.01          # the wrong refinement constraint still pulls
 
 
 def test_keyframes_without_a_reference_pose_are_refused():
