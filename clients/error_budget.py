@@ -29,7 +29,7 @@ from typing import Callable, Sequence
 import gtsam
 import numpy as np
 
-from clients.evaluate import MAX_DT_S, align_se2, nearest_in_time, transform_poses
+from clients.evaluate import MAX_DT_S, absolute_errors, align_se2, nearest_in_time, transform_poses
 from frontends.errors import CairnError
 from frontends.pose2d import between, wrap_angle
 from graph.snapshot import Snapshot
@@ -143,8 +143,8 @@ def _resolve(estimate: np.ndarray, edges: Sequence, truth: np.ndarray, rule: _Ru
 
 def _ate(truth: np.ndarray, poses: np.ndarray) -> float:
     """RMS position error after the best SE(2) alignment, m."""
-    aligned = transform_poses(align_se2(truth[:, :2], poses[:, :2]), poses)
-    return float(np.sqrt(np.mean(np.sum((aligned[:, :2] - truth[:, :2]) ** 2, axis=1))))
+    ape_m, _ = absolute_errors(truth, transform_poses(align_se2(truth, poses), poses))
+    return float(np.sqrt(np.mean(ape_m ** 2)))
 
 
 def format_budget(name: str, rows: Sequence[BudgetRow]) -> str:
