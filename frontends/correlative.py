@@ -81,23 +81,24 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     steps = np.arange(-half, half + 1, coarse_factor)
     dx, dy = (a.ravel() for a in np.meshgrid(steps, steps, indexing="xy"))
     cx, cy = _cells(src, thetas, guess[:2], grid)                          # (T, n)
-    scores = _score(coarse, cx[:, None, :] + dx[None, :, None], cy[:, None, :] + dy[None, :, None])  # (T, K)
+    scores = _window_scores(coarse, cx, cy, dx, dy)                                 # (T, K)
     order = np.argsort(scores, axis=None)[::-1][:top_k]
-    # Fine: full-resolution lattice around the best coarse cells, half-step rotations
+    # Fine: full-resolution lattice around the best coarse cells, half-step rotations; all the
+    # candidates in one gather: (candidate, rotation, offset)
     r = coarse_factor // 2
     fo = np.arange(-r, r + 1)
     fdx, fdy = (a.ravel() for a in np.meshgrid(fo, fo, indexing="xy"))
-    results = []
-    for flat in order:
-        t_i, k_i = np.unravel_index(flat, scores.shape)
-        ths = thetas[t_i] + np.array([-0.5, 0.0, 0.5]) * step_theta_rad
-        fcx, fcy = _cells(src, ths, guess[:2], grid)
-        ox, oy = dx[k_i] + fdx, dy[k_i] + fdy
-        fine = _score(grid.values, fcx[:, None, :] + ox[None, :, None], fcy[:, None, :] + oy[None, :, None])
-        a, b = np.unravel_index(int(np.argmax(fine)), fine.shape)
-        xy = guess[:2] + np.array([ox[b], oy[b]]) * res
-        results.append((float(fine[a, b]), np.array([xy[0], xy[1], ths[a]])))
-    results.sort(key=lambda item: -item[0])
+    t_i, k_i = np.unravel_index(order, scores.shape)
+    ths = thetas[t_i][:, None] + np.array([-0.5, 0.0, 0.5]) * step_theta_rad          # (C, 3)
+    fcx, fcy = _cells(src, ths.ravel(), guess[:2], grid)                              # (3C, n)
+    ox, oy = dx[k_i][:, None] + fdx, dy[k_i][:, None] + fdy                            # (C, F)
+    fine = _window_scores(grid.values, fcx, fcy, np.repeat(ox, 3, axis=0), np.repeat(oy, 3, axis=0))
+    fine = fine.reshape(len(order), 3, -1)                                             # (C, 3, F)
+    rows = np.arange(len(order))
+    best = fine.reshape(len(order), -1).argmax(axis=1)
+    a, b = np.unravel_index(best, fine.shape[1:])
+    poses = np.column_stack([guess[0] + ox[rows, b] * res, guess[1] + oy[rows, b] * res, ths[rows, a]])
+    results = sorted(zip(fine[rows, a, b].astype(float).tolist(), poses), key=lambda item: -item[0])
     top_score, top_pose = results[0]
     # Ambiguity: the best refined candidate clearly away from the winner
     runner = 0.0
@@ -118,15 +119,21 @@ def _cells(source: np.ndarray, thetas: np.ndarray, t: np.ndarray, grid: Likeliho
     return cx, cy
 
 
-def _score(values: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
-    """Mean likelihood over the last axis; cells outside the grid count 0."""
+def _window_scores(values: np.ndarray, cx: np.ndarray, cy: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """Mean likelihood (R, K) of point cells (R, n) shifted by each offset; cells outside the grid count 0.
+
+    dx, dy: offsets in cells, (K,) for every row or (R, K) one set per row.
+
+    The grid is embedded in a zero border as wide as the largest offset, twice: a point
+    further out than one offset can reach scores 0 under every offset, so its cell is
+    clamped into the border, and every shifted cell indexes the bordered grid directly.
+    """
     h, w = values.shape
-    # the grid's border cells are zero (build_likelihood_grid's margin), so clipping maps "outside" to 0;
-    # cx, cy are temporaries of the caller: clip them in place
-    np.maximum(cx, 0, out=cx)
-    np.minimum(cx, w - 1, out=cx)
-    np.maximum(cy, 0, out=cy)
-    np.minimum(cy, h - 1, out=cy)
-    cy *= w
-    cy += cx
-    return values.ravel()[cy].mean(axis=-1)
+    reach = int(max(np.abs(dx).max(), np.abs(dy).max())) + 1
+    pad = 2 * reach
+    bordered = np.zeros((h + 2 * pad, w + 2 * pad), dtype=values.dtype)
+    bordered[pad:pad + h, pad:pad + w] = values
+    width = w + 2 * pad
+    base = (np.clip(cy, -reach, h - 1 + reach) + pad) * width + np.clip(cx, -reach, w - 1 + reach) + pad
+    shift = np.broadcast_to(np.asarray(dy) * width + np.asarray(dx), (cx.shape[0], np.shape(dx)[-1]))
+    return bordered.ravel()[base[:, None, :] + shift.astype(base.dtype)[:, :, None]].mean(axis=-1)
