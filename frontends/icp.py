@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from enum import Enum
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -37,6 +38,14 @@ class ReferenceCloud:
     @property
     def size(self) -> int:
         return int(self.points.shape[0])
+
+    @cached_property
+    def lines(self) -> np.ndarray:
+        """(m + 1, 3) rows (n_x, n_y, n·p) of each point's line, plus a zero row for a kd-tree miss."""
+        rows = np.zeros((self.size + 1, 3))
+        rows[:-1, :2] = self.normals
+        rows[:-1, 2] = np.einsum("ij,ij->i", self.normals, self.points)
+        return rows
 
 
 def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float = 0.5,
@@ -144,16 +153,14 @@ def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: 
         if n_ok < params.min_inliers:
             raise DegenerateMatch(f"only {n_ok} correspondences within {gate:.2f} m")
         # Linearise
-        J, r = _residuals(source[ok], q[ok], reference, idx[ok], x[2], params.metric)
+        if point_to_line:
+            J, r = _line_residuals(q[ok], reference.lines[idx[ok]], x)
+        else:
+            J, r = _residuals(source[ok], q[ok], reference, idx[ok], x[2], params.metric)
         w = _huber_weights(r, params.huber_m)
         # Solve the weighted normal equations
         Jw = J * w[:, None]
-        H = Jw.T @ J
-        H[np.diag_indices(3)] += 1e-9
-        try:
-            step = -np.linalg.solve(H, Jw.T @ r)
-        except np.linalg.LinAlgError:
-            raise DegenerateMatch("singular normal equations") from None
+        step = -_solve_normal_equations(Jw.T @ J, Jw.T @ r)
         x += step
         x[2] = (x[2] + np.pi) % (2.0 * np.pi) - np.pi
         if (gate <= params.min_correspondence_m * 1.0001 and abs(step[2]) < params.tolerance_rad
@@ -188,9 +195,34 @@ def _residuals(src, q, reference, tgt_idx, theta, metric):
     return J, r
 
 
+def _line_residuals(q, lines, x):
+    """Point-to-line residuals of transformed source points q (n, 2) against their lines (n, 3), and
+    the Jacobians w.r.t. (tx, ty, theta): dq/dθ is q − t turned by 90°."""
+    nx, ny = lines[:, 0], lines[:, 1]
+    qx, qy = q[:, 0], q[:, 1]
+    J = np.empty((q.shape[0], 3))
+    J[:, 0], J[:, 1] = nx, ny
+    J[:, 2] = ny * (qx - x[0]) - nx * (qy - x[1])
+    return J, nx * qx + ny * qy - lines[:, 2]
+
+
+def _solve_normal_equations(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Solution of the symmetric 3x3 system H s = g by cofactors (a general solver's overhead is
+    most of an ICP iteration); DegenerateMatch when H is not positive definite."""
+    (a, b, c), (_, d, e), (_, _, f) = H.tolist()
+    a, d, f = a + 1e-9, d + 1e-9, f + 1e-9
+    g0, g1, g2 = g.tolist()
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * ca + b * cb + c * cc
+    if not det > 0.0 or not np.isfinite(det):
+        raise DegenerateMatch("singular normal equations")
+    cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
+    return np.array([ca * g0 + cb * g1 + cc * g2, cb * g0 + cd * g1 + ce * g2,
+                     cc * g0 + ce * g1 + cf * g2]) / det
+
+
 def _huber_weights(r: np.ndarray, k: float) -> np.ndarray:
-    a = np.abs(r)
-    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+    return np.minimum(1.0, k / np.maximum(np.abs(r), 1e-12))
 
 
 def _finish(source, reference, x, params, iterations, converged) -> IcpResult:
