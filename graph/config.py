@@ -125,7 +125,8 @@ class LoopClosure(_Strict):
         True, description="a match that leaves the direction of a corridor free still closes the loop across it "
                           "and in heading (its along-track part dropped); off: such matches are refused")
     wide_search_every: int = Field(3, ge=1, description="keyframes between two wide (> 1.5 m) searches")
-    confirm_m: float = Field(0.5, gt=0, description="a loop moving the estimate more than this waits for a second one")
+    confirm_m: float = Field(0.5, gt=0, description="a loop moving the estimate more than this waits for a second one, "
+                                                    "as does every loop while the estimate's relative sigma exceeds it")
     confirm_rad: float = Field(0.09, gt=0)
     consistency_m: float = Field(0.3, gt=0, description="two loops agree when their cycle closes within this")
     consistency_rad: float = Field(0.08, gt=0)
@@ -181,6 +182,8 @@ class MapRefinement(_Strict):
     radius_m: float = Field(3.0, gt=0, description="keyframes this close make a keyframe's local map")
     min_gap_keyframes: int = Field(10, ge=1, description="except those this close along the path")
     min_neighbours: int = Field(3, ge=1)
+    every_keyframes: int = Field(3, ge=1, description="match every n-th keyframe (by index): neighbouring "
+                                                      "keyframes see the same walls from nearly the same place")
     voxel_m: float = Field(0.05, gt=0)
     max_correction_m: float = Field(0.2, gt=0, description="larger corrections are loop closures' business")
     max_correction_rad: float = Field(0.05, gt=0)

@@ -5,9 +5,11 @@ back along the path but near in the current estimate. Verification matches
 k's scan against j's local map (its neighbouring keyframes, in j's frame):
 a correlative search over a window sized by the relative uncertainty, then
 point-to-line ICP with seed 003's recovery. A verified match that agrees
-with the estimate (Mahalanobis gate) is added at once with a Cauchy kernel;
-one that does not waits until a second loop confirms it (the cycle through
-both closes), so a single wrong match cannot bend the map.
+with a confident estimate (Mahalanobis gate, small correction, small relative
+sigma) is added at once with a Cauchy kernel; any other waits until a second
+loop confirms it (the cycle through both closes), so a single wrong match
+cannot bend the map -- nor a look-alike one that happens to sit near a vague
+estimate.
 
 A match in a corridor pins the corridor's cross-track position and heading but
 not where along it the scan sits. Such a loop keeps what it knows: its
@@ -241,8 +243,11 @@ class LoopCloser:
         prior = np.diag([sig_xy ** 2, sig_xy ** 2, sig_th ** 2]) + m.covariance
         maha = float(err @ np.linalg.solve(prior, err))
         big = np.hypot(err[0], err[1]) > self.cfg.confirm_m or abs(err[2]) > self.cfg.confirm_rad
+        # An estimate this uncertain cannot tell the right match from a look-alike one nearby
+        # (a corridor a few metres off): it vouches for no loop, a second loop must confirm it
+        vague = sig_xy > self.cfg.confirm_m or sig_th > self.cfg.confirm_rad
         in_gate = maha <= self.cfg.gate_chi2
-        if in_gate and not big:
+        if in_gate and not big and not vague:
             return self._accept([m])
         m = replace(m, in_gate=in_gate)
         # Large correction: wait for a second loop whose cycle with this one closes

@@ -95,7 +95,7 @@ class SlamPipeline:
         self._scan_odom: list[np.ndarray] = []   # odometry pose at each processed scan, for spot offsets
         self._refined = 0                         # keyframes before this one have been refined
         self._examined_conflicts: set[tuple[int, int]] = set()   # loops in conflict that GNC kept
-        self._last_retraction = -10**9                            # keyframe count at the last look
+        self._last_retraction = 0          # keyframe count at the last look (the session start before any)
         self._refinement_constraints = 0
         self._version = 0
         self.counters = _Counters()
@@ -352,7 +352,8 @@ class SlamPipeline:
             return
         t0 = time.perf_counter()
         constraints = refinement_constraints(
-            self._graph.poses(), [kf.scan for kf in self._keyframes], range(self._refined, len(self._keyframes)),
+            self._graph.poses(), [kf.scan for kf in self._keyframes],
+            [k for k in range(self._refined, len(self._keyframes)) if k % cfg.every_keyframes == 0],
             self._icp, cfg, self.config.scan_matching.covariance_inflation)
         self._refined = len(self._keyframes)
         for c in constraints:

@@ -21,6 +21,7 @@ COVARIANCE_INFLATION = 25.0         # as ScanMatching's default
 # Chain variance accumulated per metre driven (m^2/m, rad^2/m): a well-matched drive and a poor one
 DRIFT_SMALL = np.array([1e-4, 1e-6])
 DRIFT_LARGE = np.array([3e-3, 1e-4])
+DRIFT_VAGUE = np.array([1e-2, 2e-4])      # a lap of it: a relative sigma of about 0.8 m
 
 FAR_OFFSET_M, FAR_OFFSET_RAD = 0.8, np.radians(8.0)
 NEAR_OFFSET = np.array([0.06, -0.05, np.radians(2.0)])
@@ -197,6 +198,23 @@ def test_a_loop_that_agrees_with_the_estimate_is_accepted_at_once(laps):
     for later in range(k + 1, k + lc.cfg.skip_after_loop):
         assert lc.propose(later, est, laps.path_m, drift) is None
     assert lc.propose(k + lc.cfg.skip_after_loop, est, laps.path_m, drift) is not None
+
+
+def test_a_small_correction_of_a_vague_estimate_waits_for_a_second_loop(laps):
+    # The estimate happens to be close (NEAR_OFFSET), but after a poorly matched drive it is too
+    # uncertain to tell this match from a look-alike a few metres off: it vouches for nothing
+    drift = laps.drift_var(DRIFT_VAGUE)
+    k1 = laps.at_path(LAP_M + 3.0)
+    est = shift_tail(laps.poses, laps.at_path(LAP_M), k1, compose(laps.poses[k1], NEAR_OFFSET))
+    lc = closer()
+    m1 = verified_loop(lc, k1, est, drift, laps)
+    correction = m1.measurement - m1.guess
+    assert np.hypot(*correction[:2]) < lc.cfg.confirm_m and abs(correction[2]) < lc.cfg.confirm_rad
+    assert lc.gate(m1, est, drift) == []
+    assert (lc.counters.accepted, lc.counters.pending) == (0, 1)
+    # A second loop whose cycle with the first closes: both go in
+    m2 = verified_loop(lc, k1 + 6, est, drift, laps)
+    assert [(m.j, m.k) for m in lc.gate(m2, est, drift)] == [(m1.j, k1), (m2.j, k1 + 6)]
 
 
 def test_a_large_correction_waits_for_a_second_loop_that_closes_the_cycle(laps):
