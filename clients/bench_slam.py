@@ -24,14 +24,14 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from clients.carmen import CarmenLog, read_carmen_log
+from clients.carmen import CarmenLog, CarmenScan, read_carmen_log
 from frontends.errors import CairnError
 
 log = logging.getLogger(__name__)
@@ -50,17 +50,26 @@ class BenchError(CairnError):
 
 @dataclass(frozen=True)
 class BenchCase:
-    """One run to make: a CARMEN log to replay and the TUM reference to score it against."""
+    """One run to make: a CARMEN log to replay and the TUM reference to score it against.
+
+    ``replica`` > 0: the same log with its odometry perturbed at the level of the log's own
+    rounding (:func:`perturbed`, seeded by the replica number), to show how far the estimate
+    moves for an input that is, to its last digit, the same.
+    """
 
     building: str
     level: str
     seed: int
     log_path: Path
     ref_path: Path
+    replica: int = 0
 
     @property
     def name(self) -> str:
-        return f"{self.building}-{self.level}-{self.seed}"
+        return f"{self.building}-{self.level}-{self.seed}" + (f".p{self.replica}" if self.replica else "")
+
+    def replicated(self, replica: int) -> BenchCase:
+        return replace(self, replica=replica)
 
 
 @dataclass(frozen=True)
@@ -93,6 +102,7 @@ class RunResult:
 
     def as_dict(self) -> dict[str, Any]:
         return {"building": self.case.building, "level": self.case.level, "seed": self.case.seed,
+                **({"replica": self.case.replica} if self.case.replica else {}),
                 "log": str(self.case.log_path), "reference": str(self.case.ref_path),
                 "scans": self.scans, "wall_s": round(self.wall_s, 3),
                 "scans_per_s": round(self.scans_per_s, 2), "scores": self.scores,
@@ -186,6 +196,17 @@ def load_log(log_path: Path, max_scans: int | None = None) -> CarmenLog:
     return carmen.head(max_scans) if max_scans is not None else carmen
 
 
+PERTURBATION = 1e-6   # m and rad: the odometry's last printed digit in noisy_odometry.py's logs
+
+
+def perturbed(carmen: CarmenLog, replica: int, sigma: float = PERTURBATION) -> CarmenLog:
+    """The log with Gaussian noise of ``sigma`` (m, m, rad) on every odometry pose, seeded by ``replica``."""
+    rng = np.random.default_rng(replica)
+    scans = [CarmenScan(s.stamp, s.ranges, s.odom + rng.normal(0.0, sigma, 3), s.reference, s.hostname)
+             for s in carmen.scans]
+    return CarmenLog(scans, carmen.max_range_m, carmen.range_min_m, dict(carmen.params), carmen.source)
+
+
 def feed_log(pipeline, carmen: CarmenLog) -> None:
     """Feed a log to a pipeline (mapping or localisation): per record its odometry, then its scan."""
     for i, s in enumerate(carmen):
@@ -246,6 +267,8 @@ class _Job:
 
 def _replay(job: _Job) -> SlamRun:
     carmen = load_log(job.case.log_path, job.max_scans)
+    if job.case.replica:
+        carmen = perturbed(carmen, job.case.replica)
     if job.via_http:
         return replay_over_http(carmen, job.est_path, job.via_http, f"bench-{job.case.name}", job.config)
     return replay_in_process(carmen, job.est_path, job.config, job.case.ref_path if job.budget else None)
@@ -332,7 +355,8 @@ def summarise(results: Sequence[RunResult]) -> list[dict[str, Any]]:
     """
     groups: dict[tuple[str, str], list[RunResult]] = {}
     for r in results:
-        groups.setdefault((r.case.building, r.case.level), []).append(r)
+        if not r.case.replica:
+            groups.setdefault((r.case.building, r.case.level), []).append(r)
     summary = []
     for (building, level), runs in groups.items():
         runs = sorted(runs, key=lambda r: r.case.seed)
@@ -348,6 +372,39 @@ def summarise(results: Sequence[RunResult]) -> list[dict[str, Any]]:
                           for r in runs},
         })
     return summary
+
+
+def sensitivity(results: Sequence[RunResult]) -> list[dict[str, Any]]:
+    """Per run with replicas: the ATE as made and of each perturbed replica; then per building and
+    level the mean, median and largest ATE over all of them (empty without replicas)."""
+    runs: dict[tuple[str, str, int], list[RunResult]] = {}
+    for r in results:
+        runs.setdefault((r.case.building, r.case.level, r.case.seed), []).append(r)
+    rows, groups = [], {}
+    for (building, level, seed), rs in runs.items():
+        if len(rs) < 2:
+            continue
+        ates = [r.scores.get("ate_rmse") for r in sorted(rs, key=lambda r: r.case.replica)]
+        rows.append({"building": building, "level": level, "seed": seed, "ate_rmse": ates})
+        groups.setdefault((building, level), []).extend(a for a in ates if a is not None)
+    for (building, level), ates in groups.items():
+        rows.append({"building": building, "level": level, "seed": None, "runs": len(ates),
+                     "mean": float(np.mean(ates)), "median": float(np.median(ates)), "max": float(np.max(ates))})
+    return rows
+
+
+def format_sensitivity(rows: Sequence[Mapping[str, Any]]) -> str:
+    lines = [f"sensitivity (ate_rmse of each log as made, then of its replicas, odometry perturbed by "
+             f"{PERTURBATION:g} m / rad):"]
+    for r in rows:
+        if r["seed"] is not None:
+            lines.append(f"{r['building']:<8} {r['level']:<7} {r['seed']:>4}  "
+                         + " ".join(_fig(a, 4) for a in r["ate_rmse"]))
+    for r in rows:
+        if r["seed"] is None:
+            lines.append(f"{r['building']:<8} {r['level']:<7} over {r['runs']} runs: mean {r['mean']:.4f}  "
+                         f"median {r['median']:.4f}  max {r['max']:.4f}")
+    return "\n".join(lines)
 
 
 def _mean(values) -> float | None:
@@ -370,7 +427,8 @@ def table_header() -> str:
 
 def table_row(r: RunResult) -> str:
     s, t = r.scores, r.split_s
-    return _ROW.format(building=r.case.building, level=r.case.level, seed=r.case.seed, scans=r.scans,
+    seed = f"{r.case.seed}.p{r.case.replica}" if r.case.replica else r.case.seed
+    return _ROW.format(building=r.case.building, level=r.case.level, seed=seed, scans=r.scans,
                        wall=f"{r.wall_s:.2f}", rate=f"{r.scans_per_s:.1f}", ate=_fig(s.get("ate_rmse"), 4),
                        rpe_t=_fig(s.get("rpe1_t"), 4), rpe_r=_fig(s.get("rpe1_r"), 3),
                        final=_fig(s.get("final_t"), 3), loops=f"{r.loops['accepted']}/{r.loops['rejected']}",
@@ -414,26 +472,35 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
                levels: Sequence[str] = LEVELS, seeds: Sequence[int] = SEEDS,
                config: Mapping[str, Any] | None = None, via_http: str | None = None,
                out_dir: str | Path = "bench-out", jobs: int = 1, max_scans: int | None = None,
-               consistency: bool = False, budget: bool = False,
+               consistency: bool = False, budget: bool = False, replicas: int = 0,
                emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
     """Make the noisy logs, replay and score every (building, level, seed); the report's JSON object.
 
     ``emit`` receives the table as it grows (header, one row per run, then the summary).
     ``consistency``: also the map consistency of each estimate and of its reference
     (:mod:`clients.consistency`), a figure that needs no reference. ``budget``: also each
-    run's error budget (:mod:`clients.error_budget`), printed after the summary.
+    run's error budget (:mod:`clients.error_budget`), printed after the summary. ``replicas``:
+    also replay each log that many more times, its odometry perturbed (:func:`perturbed`); the
+    summary stays on the logs as made, the sensitivity table shows the spread.
     """
     shared = check_shared_dir(shared)
     out_dir = Path(out_dir)
+    if replicas < 0:
+        raise BenchError(f"replicas must be 0 or more, got {replicas}")
     cases = [make_noisy_case(shared, b, lv, s, out_dir) for b in buildings for lv in levels for s in seeds]
+    cases = [c.replicated(i) for c in cases for i in range(replicas + 1)]
     emit(table_header())
     results = run_bench(cases, out_dir, referee_scorer(shared), config=config, via_http=via_http,
                         max_scans=max_scans, jobs=jobs, budget=budget, on_result=lambda r: emit(table_row(r)))
     report = report_dict(results, {"shared": str(shared), "out": str(out_dir), "config": config,
                                    "via_http": via_http, "jobs": jobs, "max_scans": max_scans,
-                                   "scorer": "shared/bench/score.py"})
+                                   "replicas": replicas, "scorer": "shared/bench/score.py"})
     emit("")
     emit(format_summary(report["summary"]))
+    if replicas:
+        report["sensitivity"] = sensitivity(results)
+        emit("")
+        emit(format_sensitivity(report["sensitivity"]))
     if consistency:
         report["consistency"] = consistency_rows(results, out_dir, max_scans)
         emit("")
@@ -455,7 +522,7 @@ def consistency_rows(results: Sequence[RunResult], out_dir: Path,
     from graph.exports import read_tum_trajectory
 
     rows, references = [], {}
-    for r in results:
+    for r in (r for r in results if not r.case.replica):
         carmen = load_log(r.case.log_path, max_scans)
         est = trajectory_consistency(*read_tum_trajectory(out_dir / f"{r.case.name}.est.tum"), carmen)
         # Every level and seed of a building has the same scans and the same reference: score it once

@@ -211,7 +211,7 @@ def _bench_slam_command(args: argparse.Namespace) -> int:
     report = bench_slam(shared=args.shared, buildings=args.buildings, levels=args.levels, seeds=args.seeds,
                         config=parse_config(args.config), via_http=args.via_http, out_dir=args.out,
                         jobs=args.jobs, max_scans=args.max_scans, consistency=args.consistency,
-                        budget=args.budget, emit=lambda line: print(line, flush=True))
+                        budget=args.budget, replicas=args.replicas, emit=lambda line: print(line, flush=True))
     print(json.dumps(report))
     return 0
 
@@ -306,6 +306,10 @@ def _add_bench_commands(commands) -> None:
                    help="also each run's error budget: its pose graph re-solved with loops, sequential edges "
                         "or one of their components taken from the reference, to show which measurements "
                         "hold the error (in-process only)")
+    p.add_argument("--replicas", type=_non_negative_int, default=0, metavar="K",
+                   help="also replay each log K more times, its odometry perturbed by 1e-6 m / rad (the "
+                        "log's last digit), and print how far the ATE moves: differences between "
+                        "configurations smaller than that spread are noise (default 0)")
     p.set_defaults(run=_bench_slam_command)
     p = benches.add_parser(
         "pso", help="seed 000 Fig. 6: PSO vs a local optimiser aligning 2, 4 and 7 segments to a line map",
@@ -438,6 +442,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
     return value
 
 

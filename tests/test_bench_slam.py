@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.bench_slam import (BenchCase, consistency_rows, evaluate_scorer, format_consistency_rows,
-                                format_summary, load_log, referee_scorer, replay_in_process, report_dict,
-                                run_bench, table_header, table_row)
+from clients.bench_slam import (PERTURBATION, BenchCase, consistency_rows, evaluate_scorer,
+                                format_consistency_rows, format_sensitivity, format_summary, load_log,
+                                perturbed, referee_scorer, replay_in_process, report_dict, run_bench,
+                                sensitivity, summarise, table_header, table_row)
 from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
 from clients.cli import main
 from clients.consistency import trajectory_consistency
@@ -57,8 +58,8 @@ def test_runner_table_and_json_on_simulated_runs(tmp_path):
         assert {"ate_rmse", "rpe1_t", "rpe1_r", "final_t", "coverage"} <= scores.keys()
         assert scores["coverage"] == 1.0 and run["scans"] == 120
         odometry_ate = evaluate_scorer(case.ref_path, odom_path)["ate_rmse"]
-        # scan matching on clean simulated walls: centimetres, against odometry's decimetres
-        assert scores["ate_rmse"] < 0.25 * odometry_ate, (scores["ate_rmse"], odometry_ate)
+        # scan matching on clean simulated walls: centimetres, a fraction of the odometry's error
+        assert scores["ate_rmse"] < min(0.03, 0.5 * odometry_ate), (scores["ate_rmse"], odometry_ate)
         split = run["time_split_s"]
         assert set(split) == {"scan_matching", "loop_search", "optimisation", "refinement", "other"}
         assert split["refinement"] == 0.0                   # off by default
@@ -81,6 +82,34 @@ def test_parallel_runs_give_the_same_estimates(tmp_path):
     for a, b in zip(serial, parallel):
         assert a.case == b.case and a.scans == b.scans == 40
         assert a.scores == b.scores   # the pipeline is deterministic
+
+
+def test_a_perturbed_replica_differs_from_its_log_only_in_the_odometrys_last_digits(tmp_path):
+    case, _ = sim_case(tmp_path, seed=9, n_scans=30)
+    carmen = load_log(case.log_path)
+    a, b, again = perturbed(carmen, 1), perturbed(carmen, 2), perturbed(carmen, 1)
+    offsets = a.odometry - carmen.odometry
+    assert 0 < np.abs(offsets).max() < 10 * PERTURBATION and np.std(offsets) == pytest.approx(PERTURBATION, rel=0.5)
+    np.testing.assert_array_equal(a.odometry, again.odometry)             # seeded by the replica
+    assert not np.array_equal(a.odometry, b.odometry)
+    np.testing.assert_array_equal(a.stamps, carmen.stamps)
+    np.testing.assert_array_equal(a.references, carmen.references)
+    assert all(np.array_equal(x.ranges, y.ranges) for x, y in zip(a.scans, carmen.scans))
+
+
+def test_replicas_are_scored_apart_from_the_summary(tmp_path):
+    case, _ = sim_case(tmp_path, seed=3, n_scans=60)
+    results = run_bench([case, case.replicated(1)], tmp_path / "out", evaluate_scorer)
+    assert (tmp_path / "out" / "sim-medium-3.p1.est.tum").is_file() and results[1].case.name == "sim-medium-3.p1"
+    assert table_row(results[1]).split()[2] == "3.p1"
+    (summary,) = summarise(results)                                   # the log as made, not its replica
+    assert summary["seeds"] == [3] and summary["mean"]["ate_rmse"] == results[0].scores["ate_rmse"]
+    per_run, overall = sensitivity(results)
+    assert per_run["ate_rmse"] == [r.scores["ate_rmse"] for r in results]
+    assert overall["runs"] == 2 and overall["max"] == max(per_run["ate_rmse"])
+    assert "over 2 runs" in format_sensitivity([per_run, overall])
+    assert report_dict(results, {})["runs"][1]["replica"] == 1
+    assert sensitivity(results[:1]) == []                             # no replicas, no table
 
 
 def test_in_process_runs_settle_like_the_server(tmp_path):
