@@ -70,7 +70,8 @@ class LoopCloser:
         self.inflation = covariance_inflation
         self.counters = LoopCounters()
         self._pending: list[LoopMatch] = []
-        self._last: LoopMatch | None = None
+        self._last: LoopMatch | None = None        # the last loop accepted (paces the search)
+        self._anchor: LoopMatch | None = None      # the last one that pins both axes (bounds the drift)
         self._local_maps: dict[tuple, tuple] = {}   # (j, half) -> (reference, grids or None, conditioning)
         self._last_wide_search = -10**9
         self._last_failure = -10**9
@@ -99,11 +100,13 @@ class LoopCloser:
         return int(eligible[near][np.argmin(d[near])])
 
     def _relative_sigma(self, j, k: int, drift_var: np.ndarray, dist_m):
-        """Relative (sigma_xy m, sigma_theta rad) of k w.r.t. j: along the chain, or via the last loop."""
+        """Relative (sigma_xy m, sigma_theta rad) of k w.r.t. j: along the chain, or via the last loop
+        that pins both axes."""
         j = np.atleast_1d(j)
         dv = np.abs(drift_var[k] - drift_var[j])                     # (m, 2)
-        if self._last is not None:
-            lj, lk = self._last.j, self._last.k
+        if self._anchor is not None:
+            # a corridor loop is no shortcut: it leaves the drift along the corridor as it was
+            lj, lk = self._anchor.j, self._anchor.k
             via = np.abs(drift_var[k] - drift_var[lk]) + np.abs(drift_var[j] - drift_var[lj]) + 1e-4
             dv = np.minimum(dv, via)
         var_xy = dv[:, 0] + dv[:, 1] * (np.asarray(dist_m) + 1.0) ** 2
@@ -278,10 +281,13 @@ class LoopCloser:
         self.counters.retracted += len(removed) - len(reinstated)
         if self._last is not None and (self._last.j, self._last.k) in removed:
             self._last = None
+        if self._anchor is not None and (self._anchor.j, self._anchor.k) in removed:
+            self._anchor = None
 
     def _accept(self, loops: list[LoopMatch]) -> list[LoopMatch]:
         self.counters.accepted += len(loops)
         self._last = loops[-1]
+        self._anchor = next((m for m in reversed(loops) if not m.corridor), self._anchor)
         self.counters.pending = len(self._pending)
         return loops
 

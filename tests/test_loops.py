@@ -316,3 +316,17 @@ def test_corridor_loops_can_be_switched_off(corridor):
     lc, m = corridor_loop(corridor, corridor_loops=False)
     assert m is None and "cond" in lc.last_reason
     assert (lc.counters.rejected, lc.counters.corridor) == (1, 0)
+
+
+def test_a_corridor_loop_leaves_the_drift_along_the_corridor_as_it_was(corridor):
+    # After a loop that pins both axes, a candidate's uncertainty is measured from that loop;
+    # a corridor loop pins nothing along the corridor, so it must not shrink the search there
+    lc, m = corridor_loop(corridor)
+    drift = corridor.drift_var(DRIFT_LARGE)
+    j, k = m.j + 8, m.k + 8
+    (before,), _ = lc._relative_sigma(j, k, drift, 0.0)
+    assert lc.gate(m, corridor.poses, corridor.drift_var(DRIFT_CORRIDOR)) == [m]
+    assert lc._relative_sigma(j, k, drift, 0.0)[0][0] == before
+    pinned = replace(m, corridor=False, k=m.k + 1)
+    assert lc.gate(pinned, corridor.poses, corridor.drift_var(DRIFT_CORRIDOR)) == [pinned]
+    assert lc._relative_sigma(j, k, drift, 0.0)[0][0] < 0.5 * before
