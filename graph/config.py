@@ -172,13 +172,13 @@ class LineLandmarks(_Strict):
 class MapRefinement(_Strict):
     """Matching every keyframe against the other passes near it when the session settles (graph.refinement).
 
-    Off by default: it costs about 4 ms per keyframe at the end of a run (Intel: 4 s). It runs
-    whenever the session settles, over the keyframes since the last time, so the refined estimate
-    depends on when the session went idle: a session rebuilt after a restart (which settles once)
-    can differ slightly from one that settled several times.
+    On by default: every third keyframe, about 3 ms each when the session settles (Intel's 900
+    keyframes: 1 s). It runs whenever the session settles, over the keyframes since the last
+    time, so the refined estimate depends on when the session went idle: a session rebuilt
+    after a restart (which settles once) can differ slightly from one that settled several times.
     """
 
-    enabled: bool = Field(False, description="refine the map each time the session settles (flush, idle)")
+    enabled: bool = Field(True, description="refine the map each time the session settles (flush, idle)")
     radius_m: float = Field(3.0, gt=0, description="keyframes this close make a keyframe's local map")
     min_gap_keyframes: int = Field(10, ge=1, description="except those this close along the path")
     min_neighbours: int = Field(3, ge=1)

@@ -62,7 +62,7 @@ def test_runner_table_and_json_on_simulated_runs(tmp_path):
         assert scores["ate_rmse"] < min(0.03, 0.5 * odometry_ate), (scores["ate_rmse"], odometry_ate)
         split = run["time_split_s"]
         assert set(split) == {"scan_matching", "loop_search", "optimisation", "refinement", "other"}
-        assert split["refinement"] == 0.0                   # off by default
+        assert split["refinement"] > 0.0                    # on by default: the bench settles like the server
         assert sum(split.values()) == pytest.approx(run["wall_s"], abs=0.01)
         assert run["scans_per_s"] == pytest.approx(run["scans"] / run["wall_s"], rel=0.01)
         assert {"accepted", "rejected"} <= run["loop_closures"].keys()

@@ -71,15 +71,15 @@ def test_revisit_closes_a_loop(ci_pipeline):
 
 
 def run_with_a_wrong_first_loop(run, monkeypatch, retract_every: int):
-    """The run, the first loop closure verified once a loop has anchored the estimate 0.4 m off
-    sideways (within the gate of an estimate that certain: accepted at once).
+    """The run, the first loop closure verified once a loop that pins both axes has anchored the
+    estimate, 0.4 m off sideways (within the gate of an estimate that certain: accepted at once).
 
     Returns the pipeline, unsettled, and that loop's (j, k)."""
     verify, wrong = graph.loops.LoopCloser._verify, []
 
     def faulty(self, *args, **kwargs):
         found = verify(self, *args, **kwargs)
-        if found is not None and not wrong and self.counters.accepted > 0:
+        if found is not None and not wrong and self._anchor is not None:
             wrong.append((found.j, found.k))
             found = replace(found, measurement=found.measurement + np.array([0.0, 0.4, 0.0]))
         return found
