@@ -81,7 +81,7 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     steps = np.arange(-half, half + 1, coarse_factor)
     dx, dy = (a.ravel() for a in np.meshgrid(steps, steps, indexing="xy"))
     cx, cy = _cells(src, thetas, guess[:2], grid)                          # (T, n)
-    scores = _window_scores(coarse, cx, cy, dx, dy)                                 # (T, K)
+    scores = _window_scores(coarse, cx, cy, dx, dy)                        # (T, K)
     order = np.argsort(scores, axis=None)[::-1][:top_k]
     # Fine: full-resolution lattice around the best coarse cells, half-step rotations; all the
     # candidates in one gather: (candidate, rotation, offset)

@@ -95,7 +95,7 @@ class SlamPipeline:
         self._scan_odom: list[np.ndarray] = []   # odometry pose at each processed scan, for spot offsets
         self._refined = 0                         # keyframes before this one have been refined
         self._examined_conflicts: set[tuple[int, int]] = set()   # loops in conflict that GNC kept
-        self._last_retraction = 0          # keyframe count at the last look (the session start before any)
+        self._last_retraction = 0          # keyframe count at the last look (the first waits retract_every too)
         self._refinement_constraints = 0
         self._version = 0
         self.counters = _Counters()

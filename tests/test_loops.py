@@ -319,14 +319,17 @@ def test_corridor_loops_can_be_switched_off(corridor):
 
 
 def test_a_corridor_loop_leaves_the_drift_along_the_corridor_as_it_was(corridor):
-    # After a loop that pins both axes, a candidate's uncertainty is measured from that loop;
-    # a corridor loop pins nothing along the corridor, so it must not shrink the search there
+    # After a drive long enough for the estimate to be vague, a loop that pins both axes makes the
+    # next ones certain (their uncertainty runs from it); a corridor loop pins nothing along the
+    # corridor, so the next loop still has to wait for confirmation
     lc, m = corridor_loop(corridor)
-    drift = corridor.drift_var(DRIFT_LARGE)
-    j, k = m.j + 8, m.k + 8
-    (before,), _ = lc._relative_sigma(j, k, drift, 0.0)
+    vague = corridor.drift_var(DRIFT_VAGUE)
+    later = replace(m, j=m.j + 8, k=m.k + 8, measurement=m.guess.copy(), corridor=False)
     assert lc.gate(m, corridor.poses, corridor.drift_var(DRIFT_CORRIDOR)) == [m]
-    assert lc._relative_sigma(j, k, drift, 0.0)[0][0] == before
-    pinned = replace(m, corridor=False, k=m.k + 1)
+    assert lc.gate(later, corridor.poses, vague) == []
+    assert lc.counters.pending == 1
+
+    lc = closer()
+    pinned = replace(m, corridor=False)
     assert lc.gate(pinned, corridor.poses, corridor.drift_var(DRIFT_CORRIDOR)) == [pinned]
-    assert lc._relative_sigma(j, k, drift, 0.0)[0][0] < 0.5 * before
+    assert lc.gate(later, corridor.poses, vague) == [later]
