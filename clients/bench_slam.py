@@ -31,7 +31,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from clients.carmen import CarmenLog, CarmenScan, read_carmen_log
+from clients.carmen import CarmenLog, read_carmen_log
 from frontends.errors import CairnError
 
 log = logging.getLogger(__name__)
@@ -202,9 +202,7 @@ PERTURBATION = 1e-6   # m and rad: the odometry's last printed digit in noisy_od
 def perturbed(carmen: CarmenLog, replica: int, sigma: float = PERTURBATION) -> CarmenLog:
     """The log with Gaussian noise of ``sigma`` (m, m, rad) on every odometry pose, seeded by ``replica``."""
     rng = np.random.default_rng(replica)
-    scans = [CarmenScan(s.stamp, s.ranges, s.odom + rng.normal(0.0, sigma, 3), s.reference, s.hostname)
-             for s in carmen.scans]
-    return CarmenLog(scans, carmen.max_range_m, carmen.range_min_m, dict(carmen.params), carmen.source)
+    return replace(carmen, scans=[replace(s, odom=s.odom + rng.normal(0.0, sigma, 3)) for s in carmen.scans])
 
 
 def feed_log(pipeline, carmen: CarmenLog) -> None:

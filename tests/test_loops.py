@@ -185,10 +185,15 @@ def verified_loop(lc: LoopCloser, k: int, est: np.ndarray, drift: np.ndarray, la
     return m
 
 
+def near_revisit(laps: Keyframes) -> tuple[int, np.ndarray]:
+    """A keyframe 3 m into lap 2 and an estimate whose lap 2 sits NEAR_OFFSET off there."""
+    k = laps.at_path(LAP_M + 3.0)
+    return k, shift_tail(laps.poses, laps.at_path(LAP_M), k, compose(laps.poses[k], NEAR_OFFSET))
+
+
 def test_a_loop_that_agrees_with_the_estimate_is_accepted_at_once(laps):
     drift = laps.drift_var(DRIFT_SMALL)
-    k = laps.at_path(LAP_M + 3.0)
-    est = shift_tail(laps.poses, laps.at_path(LAP_M), k, compose(laps.poses[k], NEAR_OFFSET))
+    k, est = near_revisit(laps)
     lc = closer()
     m = verified_loop(lc, k, est, drift, laps)
     assert lc.gate(m, est, drift) == [m]
@@ -204,8 +209,7 @@ def test_a_small_correction_of_a_vague_estimate_waits_for_a_second_loop(laps):
     # The estimate happens to be close (NEAR_OFFSET), but after a poorly matched drive it is too
     # uncertain to tell this match from a look-alike a few metres off: it vouches for nothing
     drift = laps.drift_var(DRIFT_VAGUE)
-    k1 = laps.at_path(LAP_M + 3.0)
-    est = shift_tail(laps.poses, laps.at_path(LAP_M), k1, compose(laps.poses[k1], NEAR_OFFSET))
+    k1, est = near_revisit(laps)
     lc = closer()
     m1 = verified_loop(lc, k1, est, drift, laps)
     correction = m1.measurement - m1.guess
