@@ -470,7 +470,7 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
                levels: Sequence[str] = LEVELS, seeds: Sequence[int] = SEEDS,
                config: Mapping[str, Any] | None = None, via_http: str | None = None,
                out_dir: str | Path = "bench-out", jobs: int = 1, max_scans: int | None = None,
-               consistency: bool = False, budget: bool = False, replicas: int = 0,
+               consistency: bool = False, budget: bool = False, replicas: int = 0, floor: bool = False,
                emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
     """Make the noisy logs, replay and score every (building, level, seed); the report's JSON object.
 
@@ -479,7 +479,9 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
     (:mod:`clients.consistency`), a figure that needs no reference. ``budget``: also each
     run's error budget (:mod:`clients.error_budget`), printed after the summary. ``replicas``:
     also replay each log that many more times, its odometry perturbed (:func:`perturbed`); the
-    summary stays on the logs as made, the sensitivity table shows the spread.
+    summary stays on the logs as made, the sensitivity table shows the spread. ``floor``: also
+    each building's scan floor (:mod:`clients.scan_floor`): how far its reference's own scans
+    pull away from it, with ideal odometry.
     """
     shared = check_shared_dir(shared)
     out_dir = Path(out_dir)
@@ -503,6 +505,10 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
         report["consistency"] = consistency_rows(results, out_dir, max_scans)
         emit("")
         emit(format_consistency_rows(report["consistency"]))
+    if floor:
+        report["floor"] = floor_rows(results, max_scans)
+        emit("")
+        emit(format_floor_rows(report["floor"]))
     if budget:
         from clients.error_budget import format_budget
 
@@ -531,6 +537,30 @@ def consistency_rows(results: Sequence[RunResult], out_dir: Path,
         rows.append({"building": r.case.building, "level": r.case.level, "seed": r.case.seed,
                      "estimate": est.as_dict(), "reference": ref.as_dict()})
     return rows
+
+
+def floor_rows(results: Sequence[RunResult], max_scans: int | None = None) -> list[dict[str, Any]]:
+    """Per building, the scan floor of its reference (every level and seed shares scans and reference)."""
+    from clients.scan_floor import reference_floor
+    from graph.exports import read_tum_trajectory
+
+    rows, done = [], set()
+    for r in results:
+        if r.case.building in done:
+            continue
+        done.add(r.case.building)
+        floor = reference_floor(*read_tum_trajectory(r.case.ref_path), load_log(r.case.log_path, max_scans))
+        rows.append({"building": r.case.building, **floor.as_dict()})
+    return rows
+
+
+def format_floor_rows(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Per building: scans, aligned pairs and the floor's ATE against the reference."""
+    lines = ["scan floor (ATE of the reference re-solved with its own scans' pairwise alignments and ideal "
+             "odometry, sigma 5 % of each step; an estimate nearer the reference has followed odometry "
+             "against its scans):", f"{'building':<8} {'scans':>6} {'pairs':>6} {'ate_rmse':>9}"]
+    lines += [f"{r['building']:<8} {r['scans']:>6} {r['pairs']:>6} {r['ate_rmse_m']:>9.4f}" for r in rows]
+    return "\n".join(lines)
 
 
 def format_consistency_rows(rows: Sequence[Mapping[str, Any]]) -> str:

@@ -211,7 +211,8 @@ def _bench_slam_command(args: argparse.Namespace) -> int:
     report = bench_slam(shared=args.shared, buildings=args.buildings, levels=args.levels, seeds=args.seeds,
                         config=parse_config(args.config), via_http=args.via_http, out_dir=args.out,
                         jobs=args.jobs, max_scans=args.max_scans, consistency=args.consistency,
-                        budget=args.budget, replicas=args.replicas, emit=lambda line: print(line, flush=True))
+                        budget=args.budget, replicas=args.replicas, floor=args.floor,
+                        emit=lambda line: print(line, flush=True))
     print(json.dumps(report))
     return 0
 
@@ -310,6 +311,10 @@ def _add_bench_commands(commands) -> None:
                    help="also replay each log K more times, its odometry perturbed by 1e-6 m / rad (the "
                         "log's last digit), and print how far the ATE moves: differences between "
                         "configurations smaller than that spread are noise (default 0)")
+    p.add_argument("--floor", action="store_true",
+                   help="also each building's scan floor: its reference re-solved with its own scans' "
+                        "pairwise alignments and ideal odometry, to show how far the scans disagree with it "
+                        "(about 5-10 s per building)")
     p.set_defaults(run=_bench_slam_command)
     p = benches.add_parser(
         "pso", help="seed 000 Fig. 6: PSO vs a local optimiser aligning 2, 4 and 7 segments to a line map",

@@ -29,7 +29,7 @@ from typing import Callable, Sequence
 import gtsam
 import numpy as np
 
-from clients.evaluate import MAX_DT_S, absolute_errors, align_se2, nearest_in_time, transform_poses
+from clients.evaluate import MAX_DT_S, aligned_ate_rmse, nearest_in_time
 from frontends.errors import CairnError
 from frontends.pose2d import between, wrap_angle
 from graph.snapshot import Snapshot
@@ -109,10 +109,10 @@ def error_budget(snapshot: Snapshot, ref_stamps, ref_poses, cauchy_scale: float 
                           f"pose within {max_dt_s * 1e3:.0f} ms")
     truth = ref_poses[nearest]
     estimate = snapshot.keyframe_poses
-    rows = [BudgetRow("estimate", 0, _ate(truth, estimate))]
+    rows = [BudgetRow("estimate", 0, aligned_ate_rmse(truth, estimate))]
     for name, rule in RULES:
         poses, replaced = _resolve(estimate, snapshot.edges, truth, rule, cauchy_scale)
-        rows.append(BudgetRow(name, replaced, _ate(truth, poses)))
+        rows.append(BudgetRow(name, replaced, aligned_ate_rmse(truth, poses)))
     return rows
 
 
@@ -139,12 +139,6 @@ def _resolve(estimate: np.ndarray, edges: Sequence, truth: np.ndarray, rule: _Ru
     poses = np.array([[result.atPose2(i).x(), result.atPose2(i).y(), result.atPose2(i).theta()]
                       for i in range(len(estimate))])
     return poses, replaced
-
-
-def _ate(truth: np.ndarray, poses: np.ndarray) -> float:
-    """RMS position error after the best SE(2) alignment, m."""
-    ape_m, _ = absolute_errors(truth, transform_poses(align_se2(truth, poses), poses))
-    return float(np.sqrt(np.mean(ape_m ** 2)))
 
 
 def format_budget(name: str, rows: Sequence[BudgetRow]) -> str:

@@ -152,6 +152,12 @@ def absolute_errors(ref_poses, est_poses) -> tuple[np.ndarray, np.ndarray]:
     return ape_m, aae_deg
 
 
+def aligned_ate_rmse(ref_poses, est_poses) -> float:
+    """RMS position error (m) of paired poses (n, 3) after the best SE(2) alignment of the estimate."""
+    ape_m, _ = absolute_errors(ref_poses, transform_poses(align_se2(ref_poses, est_poses), est_poses))
+    return float(np.sqrt(np.mean(ape_m ** 2)))
+
+
 def relative_errors(ref_poses, est_poses, step: int) -> tuple[np.ndarray, np.ndarray]:
     """RPE over ``step`` poses: translation (n − step,) m and |rotation| (n − step,) deg."""
     ref_poses, est_poses = np.asarray(ref_poses, float), np.asarray(est_poses, float)

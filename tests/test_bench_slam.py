@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.bench_slam import (PERTURBATION, BenchCase, consistency_rows, evaluate_scorer,
-                                format_consistency_rows, format_sensitivity, format_summary, load_log,
+from clients.bench_slam import (PERTURBATION, BenchCase, consistency_rows, evaluate_scorer, floor_rows,
+                                format_consistency_rows, format_floor_rows, format_sensitivity, format_summary, load_log,
                                 perturbed, referee_scorer, replay_in_process, report_dict, run_bench,
                                 sensitivity, summarise, table_header, table_row)
 from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
@@ -144,6 +144,18 @@ def test_consistency_of_estimate_and_reference(tmp_path):
     assert odometry.median_m > 2 * est["median_m"], (odometry, est)
     text = format_consistency_rows([row])
     assert "map consistency" in text and text.splitlines()[-1].split()[:3] == ["sim", "medium", "7"]
+
+
+def test_one_scan_floor_per_building(tmp_path):
+    cases = [sim_case(tmp_path, seed, n_scans=60)[0] for seed in (1, 2)]
+    results = run_bench(cases, tmp_path / "out", evaluate_scorer)
+    (row,) = floor_rows(results)                 # two seeds, one building: one reference to re-solve
+    assert row["building"] == "sim" and row["scans"] == 60 and row["pairs"] > 60
+    # The simulator's truth as the reference: the scans agree with it to centimetres (its corridors
+    # leave ICP a little slack along them)
+    assert row["ate_rmse_m"] < 0.04, row
+    text = format_floor_rows([row])
+    assert "scan floor" in text and text.splitlines()[-1].split()[:3] == ["sim", "60", str(row["pairs"])]
 
 
 def test_replay_through_a_running_server(live_server, tmp_path):
