@@ -38,7 +38,7 @@ from frontends.errors import CairnError, DegenerateMatch
 from frontends.icp import IcpParams, build_reference, match
 from frontends.pose2d import between, wrap_angle
 from frontends.scan import voxel_downsample
-from graph.config import SessionConfig
+from graph.config import ScanMatching, SessionConfig
 
 ODOMETRY_FRACTION = 0.05   # ideal odometry's sigma: 5 % of each step (medium noise's alpha1 in noisy_odometry.py)
 RADIUS_M = 2.0             # scans this close by the reference are aligned
@@ -83,12 +83,6 @@ def scan_floor(poses, points, odometry_fraction: float = ODOMETRY_FRACTION, radi
     if odometry_fraction <= 0:
         raise FloorError(f"odometry_fraction must be positive, got {odometry_fraction}")
     sm = (config or SessionConfig()).scan_matching
-    params = IcpParams(max_iterations=sm.max_iterations, max_correspondence_m=sm.max_correspondence_m,
-                       min_correspondence_m=sm.min_correspondence_m, range_sigma_m=sm.range_sigma_m,
-                       min_support=sm.min_support)
-    clouds = [np.asarray(p, float).reshape(-1, 2) for p in points]
-    references, sources = {}, {}
-
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*poses[0]), gtsam.noiseModel.Isotropic.Sigma(3, 1e-4)))
     values = gtsam.Values()
@@ -98,7 +92,24 @@ def scan_floor(poses, points, odometry_fraction: float = ODOMETRY_FRACTION, radi
         step = between(poses[i], poses[i + 1])
         graph.add(gtsam.BetweenFactorPose2(i, i + 1, gtsam.Pose2(*step),
                                            _ideal_odometry_noise(step, odometry_fraction)))
-    pairs = 0
+    pairs = _aligned_pairs(poses, [np.asarray(p, float).reshape(-1, 2) for p in points], sm, radius_m, max_turn_rad)
+    kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_SCALE)
+    for i, j, pose, info in pairs:
+        noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Information(info))
+        graph.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*pose), noise))
+    solved = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    optimum = np.array([[solved.atPose2(i).x(), solved.atPose2(i).y(), solved.atPose2(i).theta()]
+                        for i in range(len(poses))])
+    return ScanFloor(len(poses), len(pairs), odometry_fraction, aligned_ate_rmse(poses, optimum), optimum)
+
+
+def _aligned_pairs(poses: np.ndarray, clouds: list[np.ndarray], sm: ScanMatching, radius_m: float,
+                   max_turn_rad: float) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """(i, j, pose of j in i, information) for each overlapping pair whose ICP from the reference passes."""
+    params = IcpParams(max_iterations=sm.max_iterations, max_correspondence_m=sm.max_correspondence_m,
+                       min_correspondence_m=sm.min_correspondence_m, range_sigma_m=sm.range_sigma_m,
+                       min_support=sm.min_support)
+    references, sources, pairs = {}, {}, []
     for i, j in sorted(cKDTree(poses[:, :2]).query_pairs(radius_m)):
         guess = between(poses[i], poses[j])
         if abs(float(wrap_angle(guess[2]))) > max_turn_rad:
@@ -113,15 +124,9 @@ def scan_floor(poses, points, odometry_fraction: float = ODOMETRY_FRACTION, radi
             continue
         if result.inlier_ratio < MIN_INLIER_RATIO or result.rmse_m > sm.max_rmse_m:
             continue
-        info = result.information / sm.covariance_inflation
-        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_SCALE),
-                                               gtsam.noiseModel.Gaussian.Information(0.5 * (info + info.T)))
-        graph.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*result.pose), noise))
-        pairs += 1
-    solved = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-    optimum = np.array([[solved.atPose2(i).x(), solved.atPose2(i).y(), solved.atPose2(i).theta()]
-                        for i in range(len(poses))])
-    return ScanFloor(len(poses), pairs, odometry_fraction, aligned_ate_rmse(poses, optimum), optimum)
+        info = result.information / sm.covariance_inflation     # as the pipeline inflates its covariances
+        pairs.append((i, j, result.pose, 0.5 * (info + info.T)))
+    return pairs
 
 
 def _ideal_odometry_noise(step: np.ndarray, fraction: float) -> gtsam.noiseModel.Base:
