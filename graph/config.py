@@ -115,7 +115,7 @@ class LoopClosure(_Strict):
     icp_basin_rad: float = Field(0.12, gt=0)
     icp_first_m: float = Field(1.0, gt=0, description="up to this uncertainty ICP from the estimate is tried first")
     icp_first_rad: float = Field(0.2, gt=0)
-    skip_after_loop: int = Field(3, ge=1, description="keyframes to wait after an accepted loop before the next search")
+    skip_after_loop: int = Field(2, ge=1, description="keyframes to wait after an accepted loop before the next search")
     retry_after_failure: int = Field(2, ge=1, description="keyframes to wait after a failed verification")
     max_window_m: float = Field(10.0, gt=0)
     max_window_rad: float = Field(0.8, gt=0)
