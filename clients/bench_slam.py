@@ -556,9 +556,10 @@ def floor_rows(results: Sequence[RunResult], max_scans: int | None = None) -> li
 
 def format_floor_rows(rows: Sequence[Mapping[str, Any]]) -> str:
     """Per building: scans, aligned pairs and the floor's ATE against the reference."""
+    fractions = "/".join(sorted({f"{100 * r['odometry_fraction']:g}" for r in rows}))
     lines = ["scan floor (ATE of the reference re-solved with its own scans' pairwise alignments and ideal "
-             "odometry, sigma 5 % of each step; an estimate nearer the reference has followed odometry "
-             "against its scans):", f"{'building':<8} {'scans':>6} {'pairs':>6} {'ate_rmse':>9}"]
+             f"odometry, sigma {fractions} % of each step; an estimate nearer the reference has followed "
+             "odometry against its scans):", f"{'building':<8} {'scans':>6} {'pairs':>6} {'ate_rmse':>9}"]
     lines += [f"{r['building']:<8} {r['scans']:>6} {r['pairs']:>6} {r['ate_rmse_m']:>9.4f}" for r in rows]
     return "\n".join(lines)
 

@@ -71,8 +71,8 @@ class ScanMatching(_Strict):
     min_correspondence_m: float = Field(0.1, gt=0, description="association gate the schedule shrinks to")
     range_sigma_m: float = Field(0.02, gt=0, description="laser range noise, for the ICP covariance")
     submap_keyframes: int = Field(
-        8, ge=1, le=200, description="recent keyframes in the local map; over the shared logs' replicas 8 beat "
-                                     "6, 10, 12 and 20 on both buildings")
+        8, ge=1, le=200, description="recent keyframes in the local map (8 was the best of 6-20 on the shared "
+                                     "logs' replicas; README, Results)")
     min_inlier_ratio: float = Field(0.15, ge=0, le=1, description="below it a match is rejected")
     max_rmse_m: float = Field(0.08, gt=0, description="above it a match is rejected")
     basin_check_m: float = Field(0.1, gt=0, description="a match this far from the odometry guess is re-checked near it")
