@@ -35,10 +35,11 @@ from scipy.spatial import cKDTree
 from clients.carmen import CarmenLog
 from clients.evaluate import MAX_DT_S, aligned_ate_rmse, nearest_in_time
 from frontends.errors import CairnError, DegenerateMatch
-from frontends.icp import IcpParams, build_reference, match
+from frontends.icp import build_reference, match
 from frontends.pose2d import between, wrap_angle
 from frontends.scan import voxel_downsample
 from graph.config import ScanMatching, SessionConfig
+from graph.local_matching import icp_params
 
 ODOMETRY_FRACTION = 0.05   # ideal odometry's sigma: 5 % of each step (medium noise's alpha1 in noisy_odometry.py)
 RADIUS_M = 2.0             # scans this close by the reference are aligned
@@ -106,9 +107,7 @@ def scan_floor(poses, points, odometry_fraction: float = ODOMETRY_FRACTION, radi
 def _aligned_pairs(poses: np.ndarray, clouds: list[np.ndarray], sm: ScanMatching, radius_m: float,
                    max_turn_rad: float) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
     """(i, j, pose of j in i, information) for each overlapping pair whose ICP from the reference passes."""
-    params = IcpParams(max_iterations=sm.max_iterations, max_correspondence_m=sm.max_correspondence_m,
-                       min_correspondence_m=sm.min_correspondence_m, range_sigma_m=sm.range_sigma_m,
-                       min_support=sm.min_support)
+    params = icp_params(sm)
     references, sources, pairs = {}, {}, []
     for i, j in sorted(cKDTree(poses[:, :2]).query_pairs(radius_m)):
         guess = between(poses[i], poses[j])
@@ -152,6 +151,6 @@ def reference_floor(stamps, poses, carmen: CarmenLog, odometry_fraction: float =
     paired, nearest = nearest_in_time(stamps, np.array([s.stamp for s in carmen]))
     if paired.size < 2:
         raise FloorError(f"fewer than two scans of the log have a reference pose within {MAX_DT_S * 1000:g} ms")
-    max_range_m = (config or SessionConfig()).scan_matching.max_range_m
-    points = [carmen.laser_scan(int(i)).points(max_range_m=max_range_m) for i in paired]
+    config = config or SessionConfig()
+    points = [carmen.laser_scan(int(i)).points(max_range_m=config.scan_matching.max_range_m) for i in paired]
     return scan_floor(poses[nearest], points, odometry_fraction, config=config)

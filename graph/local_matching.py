@@ -23,6 +23,13 @@ from graph.config import ScanMatching
 log = logging.getLogger(__name__)
 
 
+def icp_params(sm: ScanMatching) -> IcpParams:
+    """The ICP settings a session's scan matching asks for."""
+    return IcpParams(max_iterations=sm.max_iterations, max_correspondence_m=sm.max_correspondence_m,
+                     min_correspondence_m=sm.min_correspondence_m, range_sigma_m=sm.range_sigma_m,
+                     min_support=sm.min_support)
+
+
 def inverse_psd(cov: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric PSD matrix with its eigenvalues floored at 1e-12."""
     evals, evecs = np.linalg.eigh(0.5 * (cov + cov.T))

@@ -15,7 +15,6 @@ import numpy as np
 
 from frontends.calibration import OdometryCalibrator
 from frontends.fusion import covariance_intersection
-from frontends.icp import IcpParams
 from frontends.line_association import AssociationParams, LineMap
 from frontends.odometry import (AlphaNoise, PoseUncertainty, increment_with_covariance,
                                 start_to_end_frame)
@@ -27,7 +26,7 @@ from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.line_factors import landmark_from_observation
 from graph.line_map import observe_keyframe
-from graph.local_matching import SubmapMatcher, inverse_psd
+from graph.local_matching import SubmapMatcher, icp_params, inverse_psd
 from graph.loops import LoopCloser
 from graph.measurement_input import MeasurementInput
 from graph.refinement import refinement_constraints
@@ -65,13 +64,7 @@ class SlamPipeline:
         self._base2laser = np.array([c.base2laser.x, c.base2laser.y, c.base2laser.theta])
         self._noise = AlphaNoise(**c.odometry_noise.model_dump())
         sm = c.scan_matching
-        self._icp = IcpParams(
-            max_iterations=sm.max_iterations,
-            max_correspondence_m=sm.max_correspondence_m,
-            min_correspondence_m=sm.min_correspondence_m,
-            range_sigma_m=sm.range_sigma_m,
-            min_support=sm.min_support,
-        )
+        self._icp = icp_params(sm)
         self._loops = LoopCloser(c.loop_closure, self._icp, sm.covariance_inflation)
         self._path_m: list[float] = []          # distance travelled to each keyframe
         self._chain: list[np.ndarray] = []      # keyframe poses composed from sequential edges only
