@@ -167,6 +167,31 @@ def rooms_floorplan(rng: np.random.Generator, corridor_width_m: float = 2.0,
     return FloorPlan("rooms_floorplan", np.array(walls, float), np.array(route, float), closed=True)
 
 
+def ring_corridor(width_m: float = 50.0, height_m: float = 30.0, corridor_m: float = 2.0,
+                  door_m: float = 1.0, frame_m: float = 0.3) -> FloorPlan:
+    """A corridor round a closed block, as on many office floors: one long loop, mostly bare walls.
+
+    The outer walls are plain; the block's walls have doorways (every 9 m on the south side,
+    every 11 m on the north, none on the short sides) with frames ``frame_m`` deep, the only
+    features along the corridor. The route drives the corridor's centre line anticlockwise
+    from the south-west corner: ``2 (width + height) - 4 corridor`` metres a lap.
+    """
+    W, H, c = float(width_m), float(height_m), float(corridor_m)
+    walls = [[0, 0, W, 0], [W, 0, W, H], [W, H, 0, H], [0, H, 0, 0],       # outer
+             [W - c, c, W - c, H - c], [c, H - c, c, c]]                   # the block's short sides
+    south = list(np.arange(6.0, W - 2 * c - 3.0, 9.0))                     # offsets from (c, c) eastwards
+    north = list(np.arange(5.0, W - 2 * c - 3.0, 11.0))                    # from (W - c, H - c) westwards
+    walls += _wall_with_doors((c, c), (W - c, c), south, door_m)
+    walls += _wall_with_doors((W - c, H - c), (c, H - c), north, door_m)
+    for x in south:
+        walls += [[e, c, e, c + frame_m] for e in (c + x - door_m / 2, c + x + door_m / 2)]
+    for x in north:
+        walls += [[e, H - c, e, H - c - frame_m] for e in (W - c - x - door_m / 2, W - c - x + door_m / 2)]
+    m = c / 2
+    route = np.array([[m, m], [W - m, m], [W - m, H - m], [m, H - m], [m, m]], float)
+    return FloorPlan("ring_corridor", np.array(walls, float), route, closed=True)
+
+
 def _wall_with_doors(a, b, door_offsets_m, door_m: float) -> list[list[float]]:
     """Segments of wall a→b with gaps of ``door_m`` centred at distances ``door_offsets_m`` from a."""
     a, b = np.asarray(a, float), np.asarray(b, float)

@@ -192,7 +192,10 @@ class MapRefinement(_Strict):
     min_inlier_ratio: float = Field(0.5, ge=0, le=1)
     max_rmse_m: float = Field(0.05, gt=0)
     min_conditioning: float = Field(0.2, ge=0, le=1, description="smallest/largest eigenvalue of the match's "
-                                                                 "position information: a corridor does not count")
+                                                                 "position information: below it, a corridor")
+    corridor_constraints: bool = Field(
+        True, description="a corridor match still constrains cross-track position and heading (its along-track "
+                          "part dropped, as corridor loops); off: corridor matches are skipped")
 
 
 class CameraConfig(_Strict):

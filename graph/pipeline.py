@@ -90,6 +90,7 @@ class SlamPipeline:
         self._examined_conflicts: set[tuple[int, int]] = set()   # loops in conflict that GNC kept
         self._last_retraction = 0          # keyframe count at the last look (the first waits retract_every too)
         self._refinement_constraints = 0
+        self._refinement_corridor = 0      # of which cross-track and heading only
         self._version = 0
         self.counters = _Counters()
 
@@ -355,6 +356,7 @@ class SlamPipeline:
         if constraints:
             self._graph.reoptimise_batch()
         self._refinement_constraints += len(constraints)
+        self._refinement_corridor += sum(c.corridor for c in constraints)
         timings = self.counters.timings_s
         timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t0
 
@@ -413,7 +415,8 @@ class SlamPipeline:
                       "factors": sum(r.has_factor for r in self._spot_records),
                       "before_first_scan": c.spots_before_first_scan,
                       "factor_time_s": round(self._spots.timer.seconds, 4)},
-            "refinement": {"keyframes_refined": self._refined, "constraints": self._refinement_constraints},
+            "refinement": {"keyframes_refined": self._refined, "constraints": self._refinement_constraints,
+                           "corridor": self._refinement_corridor},
             "odometry_calibration": self._calibration.summary(),
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
         }

@@ -4,9 +4,14 @@ Loop closures tie a keyframe to one earlier place, found while the robot drove. 
 run is over (or paused), every keyframe can be matched against a local map of all the
 keyframes near it at the optimised estimate, except its own stretch of path (those are
 tied by the sequential edges already). Each good match is one more robust constraint,
-and a batch re-optimisation spreads them. Only matches that pin down both axes count
-(a corridor's along-track "information" would be the odometry's, counted twice), and
-only small corrections: this refines a consistent map, it does not close loops.
+and a batch re-optimisation spreads them. Only small corrections count: this refines a
+consistent map, it does not close loops.
+
+A match in a corridor pins the corridor's cross-track position and heading but not where
+along it the scan sits (its along-track "information" would be the odometry's, counted
+twice). As a corridor loop does (graph.loops.without_along_track), it keeps what it knows:
+its along-track part is marginalised out and its along-track offset is the estimate's
+(``refinement.corridor_constraints``; off, such matches are skipped).
 """
 from __future__ import annotations
 
@@ -21,6 +26,8 @@ from frontends.icp import IcpParams, ReferenceCloud, match
 from frontends.pose2d import between, rotation, wrap_angle
 from frontends.submap import OrientedScan, merged_reference
 from graph.config import MapRefinement
+from graph.local_matching import inverse_psd
+from graph.loops import without_along_track
 
 
 @dataclass(frozen=True)
@@ -31,6 +38,7 @@ class RefinementConstraint:
     k: int
     measurement: np.ndarray
     covariance: np.ndarray
+    corridor: bool = False     # cross-track and heading only: the along-track offset is the estimate's
 
 
 def refinement_constraints(poses: np.ndarray, scans: list[OrientedScan], keyframes: Iterable[int],
@@ -57,18 +65,24 @@ def refinement_constraints(poses: np.ndarray, scans: list[OrientedScan], keyfram
             res = match(scans[k].points, placed.reference(near, cfg.voxel_m), poses[k], icp)
         except DegenerateMatch:
             continue
-        moved = res.pose - poses[k]
-        ev = np.linalg.eigvalsh(0.5 * (res.information[:2, :2] + res.information[:2, :2].T))
-        if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m or res.degenerate
-                or np.hypot(moved[0], moved[1]) > cfg.max_correction_m
-                or abs(wrap_angle(moved[2])) > cfg.max_correction_rad
-                or ev[0] < cfg.min_conditioning * ev[-1]):
+        if res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m:
             continue
         # Map frame -> j's frame: x_j = R_jᵀ (x - t_j), θ_j = θ - θ_j; linear, so the covariance rotates
         to_j = np.eye(3)
         to_j[:2, :2] = rotation(poses[j, 2]).T
-        out.append(RefinementConstraint(j, k, between(poses[j], res.pose),
-                                        to_j @ res.covariance @ to_j.T * covariance_inflation))
+        measurement, moved = between(poses[j], res.pose), res.pose - poses[k]
+        covariance = to_j @ res.covariance @ to_j.T
+        ev = np.linalg.eigvalsh(0.5 * (res.information[:2, :2] + res.information[:2, :2].T))
+        corridor = bool(res.degenerate or ev[0] < cfg.min_conditioning * ev[-1])
+        if corridor:
+            if not cfg.corridor_constraints:
+                continue
+            guess = between(poses[j], poses[k])
+            measurement, information = without_along_track(measurement, to_j @ res.information @ to_j.T, guess)
+            moved, covariance = measurement - guess, inverse_psd(information)   # no along-track part
+        if np.hypot(moved[0], moved[1]) > cfg.max_correction_m or abs(wrap_angle(moved[2])) > cfg.max_correction_rad:
+            continue
+        out.append(RefinementConstraint(j, k, measurement, covariance * covariance_inflation, corridor))
     return out
 
 

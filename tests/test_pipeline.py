@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 import graph.loops
+from clients.evaluate import aligned_ate_rmse
 from clients.sim import l_shaped_floor, simulate_run
 from frontends.pose2d import wrap_angle
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
 from graph.pipeline import SlamPipeline
-from worlds import align_to_first, feed_run, position_errors
+from worlds import align_to_first, feed_run, position_errors, ring_laps
 
 # 300 scans (30 m) round rooms A and B of the L-shaped floor and back along the
 # corridor they started in: the route revisits its start after about 25 m
@@ -237,3 +238,17 @@ def test_out_of_order_stamps_are_refused(short_run):
 def test_empty_pipeline_snapshot():
     snap = SlamPipeline().snapshot()
     assert snap.poses.shape == (0, 3) and snap.status["scans_processed"] == 0
+
+
+def test_a_long_loop_round_a_bare_ring_corridor_closes():
+    # 198 m round an office floor's ring corridor: the odometry ends metres out, and a wide search
+    # in a bare corridor could slide along it, so it is refused until the door frames pin a revisit
+    run = ring_laps()
+    pipeline = SlamPipeline()
+    feed_run(pipeline, run)
+    pipeline.settle()
+    loops = pipeline.status()["loop_closures"]
+    assert loops["ill_conditioned"] > 0 and loops["accepted"] > 0 and loops["retracted"] == 0, loops
+    odometry = aligned_ate_rmse(run.true_poses, run.odom_poses)
+    slam = aligned_ate_rmse(run.true_poses, pipeline.snapshot().poses)
+    assert odometry > 3.0 and slam < 0.3 and slam < 0.05 * odometry, (slam, odometry)   # here 0.185 / 5.62 m

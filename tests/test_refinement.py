@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from worlds import feed_run, position_errors
+from worlds import feed_run, position_errors, ring_laps
 
+from clients.evaluate import aligned_ate_rmse
 from clients.sim import l_shaped_floor, simulate_run
+from graph.loops import CORRIDOR_ALONG_SIGMA_M
 from graph.config import SessionConfig
 from graph.pipeline import SlamPipeline
 
@@ -59,3 +61,41 @@ def test_a_second_settle_only_refines_new_keyframes(two_laps):
     first = pipeline.status()["refinement"]
     pipeline.settle()
     assert pipeline.status()["refinement"] == first
+
+
+@pytest.fixture(scope="module")
+def ring_refined():
+    """The ring corridor's laps settled with corridor constraints and without: (pipeline, ATE before settling)."""
+    run = ring_laps()
+    out = {}
+    for corridor in (True, False):
+        pipeline = SlamPipeline(SessionConfig(refinement={"corridor_constraints": corridor}))
+        feed_run(pipeline, run)
+        before = aligned_ate_rmse(run.true_poses, pipeline.snapshot().poses)
+        pipeline.settle()
+        out[corridor] = (pipeline, before)
+    return run, out
+
+
+def test_corridor_matches_refine_across_the_corridor_and_in_heading_only(ring_refined):
+    run, out = ring_refined
+    (on, before), (off, _) = out[True], out[False]
+    s_on, s_off = on.status()["refinement"], off.status()["refinement"]
+    assert s_off["corridor"] == 0 and s_on["corridor"] >= 10, (s_on, s_off)
+    # the matches that pin both axes are the same either way
+    assert s_on["constraints"] - s_on["corridor"] == s_off["constraints"]
+    corridor = []
+    for e in on.snapshot().edges:
+        if e.kind == "refinement":
+            ev = np.linalg.eigvalsh(e.information[:2, :2])
+            if ev[0] < 1.0:                          # sigma above 1 m in some direction
+                corridor.append((ev, e.information[2, 2]))
+    assert len(corridor) == s_on["corridor"]
+    for ev, heading_info in corridor:
+        # no say along the corridor; across it and in heading, the match's own (inflated) sigmas
+        assert ev[0] <= 1.0 / CORRIDOR_ALONG_SIGMA_M ** 2, ev
+        assert ev[1] > 1.0 / 0.1 ** 2 and heading_info > 1.0 / np.radians(2.0) ** 2, (ev, heading_info)
+    after_on = aligned_ate_rmse(run.true_poses, on.snapshot().poses)
+    after_off = aligned_ate_rmse(run.true_poses, off.snapshot().poses)
+    # here 0.230 m before settling, 0.185 with them, 0.231 without
+    assert after_on < 0.9 * min(before, after_off), (before, after_on, after_off)

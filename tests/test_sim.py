@@ -4,11 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.sim import (cast_rays, drift_odometry, l_shaped_floor, rooms_floorplan, simulate_run,
+from clients.sim import (cast_rays, drift_odometry, l_shaped_floor, ring_corridor, rooms_floorplan, simulate_run,
                          simulate_scan, square_room)
 from frontends.pose2d import between
 
-PLANS = {"square": square_room(), "l_shaped": l_shaped_floor(), "rooms": rooms_floorplan(np.random.default_rng(7))}
+PLANS = {"square": square_room(), "l_shaped": l_shaped_floor(), "rooms": rooms_floorplan(np.random.default_rng(7)),
+         "ring": ring_corridor()}
 
 
 def distance_to_walls(points: np.ndarray, walls: np.ndarray) -> np.ndarray:

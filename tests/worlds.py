@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from clients.sim import SimRun, l_shaped_floor, simulate_scan
+from clients.sim import SimRun, l_shaped_floor, ring_corridor, simulate_run, simulate_scan
 from frontends.pose2d import compose, invert
 
 # Room A of the L-shaped floor (x 0-6, y 2-8), seen through its two doorways:
@@ -30,6 +30,15 @@ def scan_pair(walls: np.ndarray, ref2map, ref2src, rng: np.random.Generator, **s
     ref = scan_points(walls, ref2map, rng, **scan_options)
     src = scan_points(walls, compose(ref2map, ref2src), rng, **scan_options)
     return ref, src
+
+
+def ring_laps(seed: int = 2) -> SimRun:
+    """198 m (1.3 laps) round the 50 x 30 m ring corridor at medium noise, a scan every 0.8 m.
+
+    Seed 2's odometry ends 5.6 m out (ATE); its corridors are bare walls but for door frames.
+    """
+    return simulate_run(ring_corridor(), 266, np.random.default_rng(seed), "medium",
+                        scan_period_s=1.6, turn_rate_rad_s=0.3, max_range_m=30.0)
 
 
 def align_to_first(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
