@@ -7,8 +7,8 @@ from worlds import feed_run, position_errors, ring_laps
 
 from clients.evaluate import aligned_ate_rmse
 from clients.sim import l_shaped_floor, simulate_run
-from graph.loops import CORRIDOR_ALONG_SIGMA_M
 from graph.config import SessionConfig
+from graph.loops import CORRIDOR_ALONG_SIGMA_M
 from graph.pipeline import SlamPipeline
 
 
@@ -65,7 +65,7 @@ def test_a_second_settle_only_refines_new_keyframes(two_laps):
 
 @pytest.fixture(scope="module")
 def ring_refined():
-    """The ring corridor's laps settled with corridor constraints and without: (pipeline, ATE before settling)."""
+    """The ring corridor's laps, and {corridor constraints on/off: (pipeline after settling, ATE before it)}."""
     run = ring_laps()
     out = {}
     for corridor in (True, False):
