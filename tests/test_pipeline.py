@@ -13,7 +13,7 @@ from frontends.pose2d import wrap_angle
 from graph.config import FusionMode, SessionConfig
 from graph.errors import OutOfOrder
 from graph.pipeline import SlamPipeline
-from worlds import align_to_first, feed_run, position_errors, ring_laps
+from worlds import align_to_first, feed_run, position_errors, settled_ring
 
 # 300 scans (30 m) round rooms A and B of the L-shaped floor and back along the
 # corridor they started in: the route revisits its start after about 25 m
@@ -243,10 +243,7 @@ def test_empty_pipeline_snapshot():
 def test_a_long_loop_round_a_bare_ring_corridor_closes():
     # 198 m round an office floor's ring corridor: the odometry ends metres out, and a wide search
     # in a bare corridor could slide along it, so it is refused until the door frames pin a revisit
-    run = ring_laps()
-    pipeline = SlamPipeline()
-    feed_run(pipeline, run)
-    pipeline.settle()
+    run, pipeline, _ = settled_ring()             # the defaults
     loops = pipeline.status()["loop_closures"]
     assert loops["ill_conditioned"] > 0 and loops["accepted"] > 0 and loops["retracted"] == 0, loops
     odometry = aligned_ate_rmse(run.true_poses, run.odom_poses)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from worlds import feed_run, position_errors, ring_laps
+from worlds import feed_run, position_errors, settled_ring
 
 from clients.evaluate import aligned_ate_rmse
 from clients.sim import l_shaped_floor, simulate_run
@@ -63,23 +63,9 @@ def test_a_second_settle_only_refines_new_keyframes(two_laps):
     assert pipeline.status()["refinement"] == first
 
 
-@pytest.fixture(scope="module")
-def ring_refined():
-    """The ring corridor's laps, and {corridor constraints on/off: (pipeline after settling, ATE before it)}."""
-    run = ring_laps()
-    out = {}
-    for corridor in (True, False):
-        pipeline = SlamPipeline(SessionConfig(refinement={"corridor_constraints": corridor}))
-        feed_run(pipeline, run)
-        before = aligned_ate_rmse(run.true_poses, pipeline.snapshot().poses)
-        pipeline.settle()
-        out[corridor] = (pipeline, before)
-    return run, out
-
-
-def test_corridor_matches_refine_across_the_corridor_and_in_heading_only(ring_refined):
-    run, out = ring_refined
-    (on, before), (off, _) = out[True], out[False]
+def test_corridor_matches_refine_across_the_corridor_and_in_heading_only():
+    run, on, before = settled_ring(corridor_constraints=True)
+    _, off, _ = settled_ring(corridor_constraints=False)
     s_on, s_off = on.status()["refinement"], off.status()["refinement"]
     assert s_off["corridor"] == 0 and s_on["corridor"] >= 10, (s_on, s_off)
     # the matches that pin both axes are the same either way

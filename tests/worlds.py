@@ -1,6 +1,8 @@
 """Synthetic worlds and scans shared by the estimation-core tests (built on clients.sim)."""
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from clients.sim import SimRun, l_shaped_floor, ring_corridor, simulate_run, simulate_scan
@@ -39,6 +41,22 @@ def ring_laps(seed: int = 2) -> SimRun:
     """
     return simulate_run(ring_corridor(), 266, np.random.default_rng(seed), "medium",
                         scan_period_s=1.6, turn_rate_rad_s=0.3, max_range_m=30.0)
+
+
+@lru_cache(maxsize=None)
+def settled_ring(corridor_constraints: bool = True):
+    """``ring_laps()`` through a pipeline (defaults but ``refinement.corridor_constraints``), then settled:
+    (run, pipeline, ATE before settling). Cached: the tests that share it only read it."""
+    from clients.evaluate import aligned_ate_rmse
+    from graph.config import SessionConfig
+    from graph.pipeline import SlamPipeline
+
+    run = ring_laps()
+    pipeline = SlamPipeline(SessionConfig(refinement={"corridor_constraints": corridor_constraints}))
+    feed_run(pipeline, run)
+    before = aligned_ate_rmse(run.true_poses, pipeline.snapshot().poses)
+    pipeline.settle()
+    return run, pipeline, before
 
 
 def align_to_first(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
