@@ -15,8 +15,8 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from graph.errors import GraphError
-from graph.line_factors import (FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, FactorTimer, measurement_noise,
-                                normalised_landmark, pose_line_factor)
+from graph.line_factors import (FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, HUBER_SCALE, landmark_line,
+                                pose_line_factor)
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_i
     """Gauss-Newton with step halving: linearise, solve, retract; keep a step only if the error falls.
 
     For graphs with Python CustomFactors. GTSAM's optimizers spend about ten times what one
-    linearise + solve costs per iteration on such graphs (Intel with line landmarks: 0.22 s
+    linearise + solve costs per iteration on such graphs (Intel with Python line factors: 0.22 s
     against 22 ms; with C++ factors only the two agree), so the loop is run from here.
     Stops when an accepted step lowers the error by less than ``relative_tolerance``.
     """
@@ -100,9 +100,8 @@ class PoseGraph:
         self.optimise_s = 0.0
         self.last_update_ms = 0.0
         self._landmarks: list[int] = []
-        self._python_factors = False   # CustomFactors (lines, spots): the batch uses gauss_newton
+        self._python_factors = False   # CustomFactors (camera spots): the batch uses gauss_newton
         self.line_factors = 0
-        self.line_timer = FactorTimer()
 
     @property
     def size(self) -> int:
@@ -148,18 +147,19 @@ class PoseGraph:
         self._records.append(FactorRecord(i, j, np.asarray(measurement, float), info, kind, robust))
         self._record_factors.append(f)
 
-    def add_line_landmark(self, k: int, initial) -> None:
-        """A line landmark L(k): map-frame (ρ m, α rad) with its initial estimate."""
-        self._new_values.insert(L(k), np.asarray(initial, float).reshape(2))
+    def add_line_landmark(self, k: int, initial: gtsam.Pose2) -> None:
+        """A line landmark L(k) with its initial value (graph.line_factors.landmark_pose)."""
+        self._new_values.insert(L(k), initial)
         self._landmarks.append(k)
 
-    def add_line_observation(self, i: int, k: int, measured, covariance, base2laser,
+    def add_line_observation(self, i: int, k: int, measured, covariance, base2laser, base2map,
                              floor_sigmas=(FLOOR_SIGMA_RHO_M, FLOOR_SIGMA_ALPHA_RAD),
-                             huber_scale: float | None = 1.345) -> None:
-        """Keyframe i saw landmark k as the laser-frame line ``measured`` (ρ, α) with covariance (2, 2)."""
-        noise = measurement_noise(covariance, floor_sigmas[0], floor_sigmas[1], huber_scale)
-        f = pose_line_factor(X(i), L(k), measured, base2laser, noise, self.line_timer)
-        self._python_factors = True
+                             huber_scale: float | None = HUBER_SCALE, anchors: bool = False) -> None:
+        """Keyframe i (estimated at base2map) saw landmark k as the laser-frame line ``measured`` (ρ, α)
+        with covariance (2, 2); ``anchors`` for the sighting the landmark was made from."""
+        values = self._new_values if self._new_values.exists(L(k)) else self._estimate
+        f = pose_line_factor(X(i), L(k), measured, covariance, base2laser, base2map, values.atPose2(L(k)),
+                             floor_sigmas[0], floor_sigmas[1], huber_scale, anchors)
         self._new_factors.add(f)
         self._all_factors.add(f)
         self._other_factors.append(f)
@@ -182,7 +182,7 @@ class PoseGraph:
 
     def line_landmarks(self) -> dict[int, np.ndarray]:
         """{k: (ρ ≥ 0 m, α rad)} current estimate of every line landmark, map frame."""
-        return {k: normalised_landmark(self._estimate.atPoint2(L(k))) for k in self._landmarks
+        return {k: landmark_line(self._estimate.atPose2(L(k))) for k in self._landmarks
                 if self._estimate.exists(L(k))}
 
     def update(self, extra_iterations: int = 0) -> None:
@@ -307,8 +307,11 @@ class PoseGraph:
         """(n, 3) current estimate of every keyframe, in index order."""
         if self._n == 0:
             return np.zeros((0, 3))
-        arr = gtsam.utilities.extractPose2(self._estimate)   # rows in key order
-        return np.asarray(arr, float).reshape(-1, 3)
+        # Rows in key order, and line landmarks L(k) (Pose2 too) sort before the keyframes X(i)
+        arr = np.asarray(gtsam.utilities.extractPose2(self._estimate), float).reshape(-1, 3)
+        keys = np.asarray(self._estimate.keys(), np.uint64)
+        n_keyframes = int(np.count_nonzero((keys >> np.uint64(56)) == X(0) >> 56))
+        return arr[len(arr) - n_keyframes:]
 
     def marginal_covariance(self, i: int) -> np.ndarray:
         return np.asarray(self._isam.marginalCovariance(X(i)))

@@ -24,7 +24,7 @@ from frontends.spots import SpotMeasurement
 from frontends.submap import OrientedScan, assemble_reference, orient_scan
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
-from graph.line_factors import landmark_from_observation
+from graph.line_factors import landmark_pose
 from graph.line_map import observe_keyframe
 from graph.local_matching import SubmapMatcher, icp_params, inverse_psd
 from graph.loops import LoopCloser
@@ -330,10 +330,11 @@ class SlamPipeline:
         key = self._line_keys
         self._line_keys += 1
         _, base2map, measured, _ = track[0]
-        self._graph.add_line_landmark(key, landmark_from_observation(base2map, self._base2laser, measured))
-        for node, _, measured, covariance in track:
-            self._graph.add_line_observation(node, key, measured, covariance, self._base2laser,
-                                             (lc.floor_sigma_rho_m, lc.floor_sigma_alpha_rad), lc.huber_scale)
+        self._graph.add_line_landmark(key, landmark_pose(base2map, self._base2laser, measured))
+        for n, (node, base2map, measured, covariance) in enumerate(track):
+            self._graph.add_line_observation(node, key, measured, covariance, self._base2laser, base2map,
+                                             (lc.floor_sigma_rho_m, lc.floor_sigma_alpha_rad), lc.huber_scale,
+                                             anchors=n == 0)
 
     def settle(self) -> None:
         """The session is idle: settle loop conflicts left waiting; refine the map if the config asks
@@ -408,8 +409,7 @@ class SlamPipeline:
                 "total_s": round(g.optimise_s, 4),
             },
             "loop_closures": dict(self._loops.counters.__dict__),
-            "lines": {"landmarks": self._line_keys, "factors": g.line_factors,
-                      "factor_time_s": round(g.line_timer.seconds, 4)},
+            "lines": {"landmarks": self._line_keys, "factors": g.line_factors},
             "spots": {"received": c.spots_received, "pending": len(self._pending_spots),
                       "processed": len(self._spot_records),
                       "factors": sum(r.has_factor for r in self._spot_records),

@@ -10,7 +10,8 @@ Direct factor (seed 001 eq. 3.24), one spot on a known wall line (ρ, α) of the
     e = h(x) - z,   h(x) = (u(l(x)), v(l(x)), l(x))        (frontends.spots.measure)
 
 Spot-on-wall factor: the triangulated spot p (base plane, frontends.spots.triangulate) must lie
-on the wall, a fixed line or a line landmark ``L(k)`` (Point2 (ρ m, α rad), as graph.line_factors):
+on the wall, a fixed line (ρ m, α rad) or a line landmark ``L(k)`` (graph.line_factors' Pose2, its (ρ, α)
+by ``landmark_line``):
 
     P = t + R(θ) p,  e = n(α)·P - ρ
     ∂e/∂v = n(α)ᵀ R(θ),  ∂e/∂ω = n(α)ᵀ R(θ) J p  (J the +90° turn),  ∂e/∂ρ = -1,  ∂e/∂α = n'(α)·P
@@ -24,7 +25,15 @@ import gtsam
 import numpy as np
 
 from frontends.spots import SpotMeasurement, SpotPoint, SpotRig, measure
-from graph.line_factors import FactorTimer
+from graph.line_factors import landmark_line
+
+class FactorTimer:
+    """Wall time spent evaluating Python factors (error and Jacobians), s."""
+
+    def __init__(self):
+        self.seconds = 0.0
+        self.calls = 0
+
 
 # Added in quadrature to a spot's along-normal sigma: wall roughness, the beam's calibration
 FLOOR_SIGMA_WALL_M = 0.002
@@ -125,18 +134,19 @@ def spot_on_wall_factor(pose_key: int, spot: SpotPoint, wall, noise: gtsam.noise
 
 def spot_on_line_factor(pose_key: int, line_key: int, spot: SpotPoint, noise: gtsam.noiseModel.Base,
                         timer: FactorTimer | None = None) -> gtsam.CustomFactor:
-    """A triangulated spot on a line landmark (Point2 (ρ, α), map frame): between a Pose2 and the line."""
+    """A triangulated spot on a line landmark (graph.line_factors' Pose2, map frame): between a Pose2 and the wall."""
     point = spot.point_xy.copy()
 
     def evaluate(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         t0 = time.perf_counter()
         p = values.atPose2(this.keys()[0])
         pose = (p.x(), p.y(), p.theta())
-        line = values.atPoint2(this.keys()[1])
+        line, d_line = landmark_line(values.atPose2(this.keys()[1]), jacobian=True)
         if H is None:
             e = spot_wall_error(pose, point, line)
         else:
-            e, H[0], H[1] = spot_wall_error(pose, point, line, jacobians=True)
+            e, H[0], h_line = spot_wall_error(pose, point, line, jacobians=True)
+            H[1] = h_line @ d_line
         if timer is not None:
             timer.seconds += time.perf_counter() - t0
             timer.calls += 1

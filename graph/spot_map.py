@@ -24,8 +24,8 @@ import numpy as np
 from frontends.pose2d import compose
 from frontends.spots import SpotMeasurement, SpotPoint, SpotRig, nearest_wall, triangulate, wall_lines
 from graph.config import SpotConfig
-from graph.line_factors import FactorTimer
-from graph.spot_factors import spot_error, spot_noise, spot_wall_error, spot_wall_noise
+from graph.line_factors import landmark_line
+from graph.spot_factors import FactorTimer, spot_error, spot_noise, spot_wall_error, spot_wall_noise
 
 
 @dataclass(frozen=True)
@@ -94,19 +94,20 @@ def direct_spot_factor(pose_key: int, rel, rig: SpotRig, spot: SpotMeasurement, 
 
 def offset_spot_on_line_factor(pose_key: int, line_key: int, rel, point_base_xy, noise: gtsam.noiseModel.Base,
                                timer: FactorTimer | None = None) -> gtsam.CustomFactor:
-    """The triangulated spot (base plane at X(k) ∘ rel) on the line landmark L (ρ, α), map frame."""
+    """The triangulated spot (base plane at X(k) ∘ rel) on the line landmark L (a Pose2, graph.line_factors)."""
     rel = gtsam.Pose2(*map(float, rel))
     point = np.asarray(point_base_xy, float).copy()
 
     def evaluate(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         t0 = time.perf_counter()
         pose, adjoint = _offset_pose(values, this.keys()[0], rel)
-        line = values.atPoint2(this.keys()[1])
+        line, d_line = landmark_line(values.atPose2(this.keys()[1]), jacobian=True)
         if H is None:
             e = spot_wall_error(pose, point, line)
         else:
-            e, h_pose, H[1] = spot_wall_error(pose, point, line, jacobians=True)
+            e, h_pose, h_line = spot_wall_error(pose, point, line, jacobians=True)
             H[0] = h_pose @ adjoint
+            H[1] = h_line @ d_line
         if timer is not None:
             timer.seconds += time.perf_counter() - t0
             timer.calls += 1

@@ -1,4 +1,4 @@
-"""Pose–line factors: analytic Jacobians against numerical ones, and walls mapped in the graph."""
+"""Pose–line factors: GTSAM's BetweenFactorPose2 against the (ρ, α) measurement model, and walls mapped in the graph."""
 from __future__ import annotations
 
 import math
@@ -10,85 +10,115 @@ from gtsam.symbol_shorthand import L, X
 
 from clients.sim import square_room, simulate_run
 from graph.config import LineLandmarks, SessionConfig
-from graph.line_factors import (FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, landmark_from_observation, line_error,
-                                measurement_noise, pose_line_factor)
+from graph.line_factors import (ALONG_WALL_SIGMA_M, FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, landmark_line, landmark_pose,
+                                line_error, pose_line_factor)
 from graph.pipeline import SlamPipeline
 from worlds import feed_run, position_errors
 
 EPS = 1e-6
+SIGMA = np.diag([0.03 ** 2, 0.02 ** 2])          # a segment's (ρ, α) covariance, before the floor
 
 
-def _numerical_jacobians(pose, base2laser, landmark, measured):
-    """Central differences of line_error: pose through Pose2.retract (GTSAM's tangent), landmark in R²."""
-    p = gtsam.Pose2(*pose)
-    h_pose = np.zeros((2, 3))
-    for j in range(3):
-        d = np.zeros(3)
-        d[j] = EPS
-        plus, minus = p.retract(d), p.retract(-d)
-        h_pose[:, j] = (line_error((plus.x(), plus.y(), plus.theta()), base2laser, landmark, measured)
-                        - line_error((minus.x(), minus.y(), minus.theta()), base2laser, landmark, measured)) / (2 * EPS)
-    h_landmark = np.zeros((2, 2))
-    for j in range(2):
-        d = np.zeros(2)
-        d[j] = EPS
-        h_landmark[:, j] = (line_error(pose, base2laser, landmark + d, measured)
-                            - line_error(pose, base2laser, landmark - d, measured)) / (2 * EPS)
-    return h_pose, h_landmark
+def _total_covariance():
+    return SIGMA + np.diag([FLOOR_SIGMA_RHO_M ** 2, FLOOR_SIGMA_ALPHA_RAD ** 2])
 
 
-def _random_states(rng, n):
-    """(pose, base2laser, landmark, measured) with the measurement near the prediction."""
-    for _ in range(n):
-        pose = rng.uniform([-5, -5, -math.pi], [5, 5, math.pi])
-        base2laser = rng.uniform([-0.5, -0.5, -1.0], [0.5, 0.5, 1.0])
-        landmark = np.array([rng.uniform(0.0, 6.0), rng.uniform(-math.pi, math.pi)])
-        predicted = line_error(pose, base2laser, landmark, np.zeros(2))
-        measured = predicted + rng.normal(0.0, [0.05, 0.05])
-        yield pose, base2laser, landmark, measured
-
-
-def test_jacobians_match_numerical_at_random_states():
-    rng = np.random.default_rng(0)
-    for pose, base2laser, landmark, measured in _random_states(rng, 50):
-        _, h_pose, h_landmark = line_error(pose, base2laser, landmark, measured, jacobians=True)
-        num_pose, num_landmark = _numerical_jacobians(pose, base2laser, landmark, measured)
-        np.testing.assert_allclose(h_pose, num_pose, atol=1e-6)
-        np.testing.assert_allclose(h_landmark, num_landmark, atol=1e-6)
-
-
-@pytest.mark.parametrize("alpha", [math.pi - 1e-4, -math.pi + 1e-4, math.pi / 2 + 1e-4])
-def test_jacobians_near_angle_wrap_and_flip(alpha):
-    """α' near ±π (wrap) and a measurement whose normal points the other way (ρ flip)."""
-    pose = np.array([0.3, -0.2, 0.1])
-    base2laser = np.array([0.1, 0.05, 0.0])
-    landmark = np.array([2.0, alpha + 0.1])
-    for flipped in (False, True):
-        measured = line_error(pose, base2laser, landmark, np.zeros(2))
-        if flipped:
-            measured = np.array([-measured[0], measured[1] + math.pi])
-        e, h_pose, h_landmark = line_error(pose, base2laser, landmark, measured, jacobians=True)
-        np.testing.assert_allclose(e, 0.0, atol=1e-9)
-        num_pose, num_landmark = _numerical_jacobians(pose, base2laser, landmark, measured)
-        np.testing.assert_allclose(h_pose, num_pose, atol=1e-6)
-        np.testing.assert_allclose(h_landmark, num_landmark, atol=1e-6)
-
-
-def test_custom_factor_linearises_with_the_analytic_jacobians():
-    pose, base2laser = np.array([1.0, 2.0, 0.5]), np.array([0.2, 0.0, 0.0])
-    measured = np.array([3.0, 0.3])
-    landmark = landmark_from_observation(pose, base2laser, measured) + [0.01, 0.002]
-    noise = gtsam.noiseModel.Unit.Create(2)
+def _values(pose: gtsam.Pose2, landmark: gtsam.Pose2) -> gtsam.Values:
     values = gtsam.Values()
-    values.insert(X(0), gtsam.Pose2(*pose))
+    values.insert(X(0), pose)
     values.insert(L(0), landmark)
-    factor = pose_line_factor(X(0), L(0), measured, base2laser, noise)
-    _, h_pose, h_landmark = line_error(pose, base2laser, landmark, measured, jacobians=True)
-    a, _ = factor.linearize(values).jacobian()
-    np.testing.assert_allclose(a, np.hstack([h_pose, h_landmark]), atol=1e-12)
-    # The initial value is the observation carried into the map frame: zero error there
-    exact = landmark_from_observation(pose, base2laser, measured)
-    np.testing.assert_allclose(line_error(pose, base2laser, exact, measured), 0.0, atol=1e-12)
+    return values
+
+
+def _reference_cost(pose: gtsam.Pose2, base2laser, landmark: gtsam.Pose2, measured) -> float:
+    """½ eᵀ Σ⁻¹ e of the measurement model, the landmark read as its (ρ, α)."""
+    e = line_error((pose.x(), pose.y(), pose.theta()), base2laser, landmark_line(landmark), measured)
+    return 0.5 * float(e @ np.linalg.solve(_total_covariance(), e))
+
+
+def _random_sightings(rng, n, pose_sigmas=(0.03, 0.03, 0.01)):
+    """(pose, base2laser, measured, landmark): a wall seen from a pose, its landmark anchored up to
+    5 m along the wall from the foot point, the pose estimate ``pose_sigmas`` off the one that saw it."""
+    for _ in range(n):
+        truth = rng.uniform([-5, -5, -math.pi], [5, 5, math.pi])
+        base2laser = rng.uniform([-0.5, -0.5, -1.0], [0.5, 0.5, 1.0])
+        measured = np.array([rng.uniform(0.5, 8.0), rng.uniform(-math.pi, math.pi)])
+        landmark = landmark_pose(truth, base2laser, measured).compose(gtsam.Pose2(rng.uniform(-5.0, 5.0), 0.0, 0.0))
+        pose = gtsam.Pose2(*truth).retract(rng.normal(0.0, pose_sigmas))
+        yield pose, base2laser, measured, landmark
+
+
+def _factor(pose, base2laser, measured, landmark, huber_scale=None):
+    return pose_line_factor(X(0), L(0), measured, SIGMA, base2laser, (pose.x(), pose.y(), pose.theta()), landmark,
+                            huber_scale=huber_scale)
+
+
+def test_the_factor_measures_the_line_error_near_its_estimate():
+    """Pose a few cm and half a degree off, the landmark's line moved as much, its anchor a few cm along
+    the wall: GTSAM's factor costs what the (ρ, α) measurement model does, to second order (ρ Δα² / 2
+    and the like, a few per cent). Without the Logmap coupling term it is 40 % off at the median."""
+    rng = np.random.default_rng(0)
+    relative = []
+    for pose, base2laser, measured, landmark in _random_sightings(rng, 100):
+        factor = _factor(pose, base2laser, measured, landmark)
+        for _ in range(5):
+            p = pose.retract(rng.normal(0.0, [0.05, 0.05, 0.01]))
+            lm = landmark.retract(rng.normal(0.0, [0.03, 0.03, 0.01]))
+            reference = _reference_cost(p, base2laser, lm, measured)
+            relative.append(abs(factor.error(_values(p, lm)) - reference) / max(reference, 0.02))
+    assert np.median(relative) < 0.02 and max(relative) < 0.2
+
+
+def test_the_factor_linearises_to_the_measurement_models_information():
+    """Where the sighting agrees with the estimate, the factor's Gauss-Newton information is Jᵀ Σ⁻¹ J
+    of line_error (landmark through its (ρ, α)), up to the along-wall coordinate's 1/ALONG_WALL_SIGMA_M²."""
+    rng = np.random.default_rng(1)
+    for pose, base2laser, measured, landmark in _random_sightings(rng, 30, pose_sigmas=(0.0, 0.0, 0.0)):
+        factor = _factor(pose, base2laser, measured, landmark)
+        a, _ = factor.linearize(_values(pose, landmark)).jacobian()
+        jac = np.zeros((2, 6))
+        for j in range(6):
+            d = np.zeros(6)
+            d[j] = EPS
+            plus = [pose.retract(d[:3]), landmark.retract(d[3:])]
+            minus = [pose.retract(-d[:3]), landmark.retract(-d[3:])]
+            e = [line_error((p.x(), p.y(), p.theta()), base2laser, landmark_line(lm), measured) for p, lm in (plus, minus)]
+            jac[:, j] = (e[0] - e[1]) / (2 * EPS)
+        expected = jac.T @ np.linalg.solve(_total_covariance(), jac)
+        expected[3, 3] += ALONG_WALL_SIGMA_M ** -2
+        np.testing.assert_allclose(a.T @ a, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_a_flipped_measurement_is_the_same_line():
+    """(ρ, α) and (-ρ, α + π) are one line: the same factor."""
+    rng = np.random.default_rng(2)
+    for pose, base2laser, measured, landmark in _random_sightings(rng, 20):
+        flipped = np.array([-measured[0], measured[1] + math.pi])
+        values = _values(pose.retract(rng.normal(0.0, [0.1, 0.1, 0.02])), landmark)
+        assert (_factor(pose, base2laser, flipped, landmark).error(values)
+                == pytest.approx(_factor(pose, base2laser, measured, landmark).error(values), rel=1e-9, abs=1e-12))
+
+
+def test_a_landmark_starts_on_the_wall_it_was_seen_on():
+    rng = np.random.default_rng(3)
+    for pose, base2laser, measured, _ in _random_sightings(rng, 20):
+        xyt = (pose.x(), pose.y(), pose.theta())
+        np.testing.assert_allclose(line_error(xyt, base2laser, landmark_line(landmark_pose(xyt, base2laser, measured)),
+                                              measured), 0.0, atol=1e-9)
+
+
+def test_landmark_line_jacobian_matches_numerical():
+    """d(ρ, α)/dδ of a landmark, as the camera-spot factors use it, either side of the origin."""
+    for landmark in (gtsam.Pose2(2.0, 3.0, 0.4), gtsam.Pose2(-1.0, 0.5, 2.9), gtsam.Pose2(0.3, -4.0, -2.0)):
+        _, d = landmark_line(landmark, jacobian=True)
+        num = np.zeros((2, 3))
+        for j in range(3):
+            step = np.zeros(3)
+            step[j] = EPS
+            diff = landmark_line(landmark.retract(step)) - landmark_line(landmark.retract(-step))
+            diff[1] = math.remainder(diff[1], 2 * math.pi)
+            num[:, j] = diff / (2 * EPS)
+        np.testing.assert_allclose(d, num, atol=1e-6)
 
 
 def test_the_factor_floors_are_the_session_defaults():
@@ -96,12 +126,15 @@ def test_the_factor_floors_are_the_session_defaults():
     assert (lines.floor_sigma_rho_m, lines.floor_sigma_alpha_rad) == (FLOOR_SIGMA_RHO_M, FLOOR_SIGMA_ALPHA_RAD)
 
 
-def test_noise_floor_and_kernel():
-    tiny = np.diag([1e-10, 1e-10])
-    robust = measurement_noise(tiny, 0.02, 0.01, 1.345)
-    gaussian = measurement_noise(tiny, 0.02, 0.01, None)
-    np.testing.assert_allclose(gaussian.whiten(np.array([0.02, 0.01])), [1.0, 1.0], rtol=1e-4)
-    assert isinstance(robust, gtsam.noiseModel.Robust)
+def test_the_huber_kernel_caps_a_wrong_sighting():
+    """Far from the wall, the robust factor costs linearly in the error (Huber: k (r - k/2), r the whitened
+    error), the Gaussian one quadratically (r² / 2)."""
+    pose, base2laser, measured, landmark = next(_random_sightings(np.random.default_rng(4), 1))
+    far = landmark.retract(np.array([0.0, 1.0, 0.0]))      # the wall a metre off
+    robust = _factor(pose, base2laser, measured, landmark, huber_scale=1.345).error(_values(pose, far))
+    gaussian = _factor(pose, base2laser, measured, landmark).error(_values(pose, far))
+    r = math.sqrt(2.0 * gaussian)
+    assert r > 10.0 and robust == pytest.approx(1.345 * (r - 1.345 / 2), rel=1e-6)
 
 
 def _true_lines(walls):

@@ -9,6 +9,7 @@ from gtsam.symbol_shorthand import L, X
 
 from clients.bench_spots import ROOM_WALLS, SIGMA_PX, SIGMA_RANGE_M, first_wall, seed_rig
 from frontends.spots import SpotMeasurement, measure, triangulate, wall_lines
+from graph.line_factors import landmark_line
 from graph.spot_factors import (spot_error, spot_factor, spot_noise, spot_on_line_factor, spot_on_wall_factor,
                                 spot_wall_error, spot_wall_noise)
 
@@ -105,6 +106,9 @@ def test_spot_on_line_factors_map_a_wall_from_known_poses():
                 graph.add(spot_on_line_factor(X(i), L(0), point, spot_wall_noise(point, pose, wall)))
                 k += 1
     assert k >= 2
-    values.insert(L(0), np.array([2.3, 0.05]))
-    line = _optimise(graph, values).atPoint2(L(0))
+    # The landmark as the graph keeps it (graph.line_factors): a Pose2 on the wall, 20 cm and 3° off
+    values.insert(L(0), gtsam.Pose2(2.3, 0.0, 0.05 - math.pi / 2))
+    # Spots say nothing of where along the wall the landmark's anchor is: a weak prior holds it
+    graph.add(gtsam.PriorFactorPose2(L(0), values.atPose2(L(0)), gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0, 1e3, 1e3]))))
+    line = landmark_line(_optimise(graph, values).atPose2(L(0)))
     assert abs(line[0] - 2.5) < 2e-3 and abs(line[1]) < 2e-3

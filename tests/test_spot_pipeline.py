@@ -126,10 +126,12 @@ def test_offset_factors_jacobians_match_numerical_ones():
     np.testing.assert_allclose(analytic * sigmas[:, None], _numerical_jacobian(f, values, X(0)), atol=1e-4)
 
     line_key = gtsam.symbol("L", 0)
-    values.insert(line_key, np.array([8.0, 0.05]))
+    # The wall (ρ, α) = (8 m, 0.05 rad) as the graph keeps a line landmark (graph.line_factors): a Pose2 on it
+    values.insert(line_key, gtsam.Pose2(8.0 * math.cos(0.05), 8.0 * math.sin(0.05), 0.05 - math.pi / 2))
     g = offset_spot_on_line_factor(X(0), line_key, rel, np.array([5.0, 0.2]), gtsam.noiseModel.Isotropic.Sigma(1, 1.0))
-    h_pose = g.linearize(values).jacobian()[0][:, :3]
-    np.testing.assert_allclose(h_pose, _numerical_jacobian(g, values, X(0)), atol=1e-5)
+    jacobian = g.linearize(values).jacobian()[0]
+    np.testing.assert_allclose(jacobian[:, :3], _numerical_jacobian(g, values, X(0)), atol=1e-5)
+    np.testing.assert_allclose(jacobian[:, 3:], _numerical_jacobian(g, values, line_key), atol=1e-5)
 
 
 def test_without_a_wall_map_spots_land_on_line_landmarks(square_run):
