@@ -131,11 +131,12 @@ def fit_line(points: np.ndarray, fit: LineFit = LineFit.total_least_squares) -> 
     if fit is LineFit.regression:
         return _fit_regression(pts)
     # Orthogonal regression: the normal is the scatter matrix's minor eigenvector
-    c = pts.mean(axis=0)
-    d = pts - c
-    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    # (called some fifty times per scan: one centring and one product, not numpy's mean and three dots)
+    cx, cy = pts.sum(axis=0) / pts.shape[0]
+    d = pts - (cx, cy)
+    (sxx, sxy), (_, syy) = (d.T @ d).tolist()
     alpha = 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
-    return normalise_line(float(c[0] * math.cos(alpha) + c[1] * math.sin(alpha)), alpha)
+    return normalise_line(cx * math.cos(alpha) + cy * math.sin(alpha), alpha)
 
 
 def _fit_regression(pts: np.ndarray) -> tuple[float, float]:
@@ -161,7 +162,7 @@ def normalise_line(rho: float, alpha: float) -> tuple[float, float]:
     """The same line with ρ ≥ 0 and α wrapped to [-π, π)."""
     if rho < 0.0:
         rho, alpha = -rho, alpha + math.pi
-    return float(rho), float(wrap_angle(alpha))
+    return float(rho), float((alpha + math.pi) % (2.0 * math.pi) - math.pi)
 
 
 def line_covariance(points: np.ndarray, rho: float, alpha: float, range_sigma_m: float) -> np.ndarray:
@@ -179,17 +180,25 @@ def line_covariance(points: np.ndarray, rho: float, alpha: float, range_sigma_m:
     The regression fit shares this first-order covariance where its residual axis is near the normal.
     """
     pts = np.asarray(points, float)
-    n = np.array([math.cos(alpha), math.sin(alpha)])
-    t = np.array([-n[1], n[0]])
-    s = pts @ t
-    beams = pts / np.maximum(np.hypot(pts[:, 0], pts[:, 1]), 1e-12)[:, None]
-    var_e = (range_sigma_m * (beams @ n)) ** 2
+    return _line_covariance(pts, _projections(pts, alpha), range_sigma_m)
+
+
+def _projections(pts: np.ndarray, alpha: float) -> np.ndarray:
+    """(n, 2): each point's n·p and t·p, n = (cos α, sin α), t = n turned +90°."""
+    c, sn = math.cos(alpha), math.sin(alpha)
+    return pts @ np.array([[c, -sn], [sn, c]])
+
+
+def _line_covariance(pts: np.ndarray, proj: np.ndarray, range_sigma_m: float) -> np.ndarray:
+    """line_covariance with the points' projections (``_projections``) already made."""
+    s = proj[:, 1]
+    var_e = range_sigma_m ** 2 * proj[:, 0] ** 2 / np.maximum(np.einsum("ij,ij->i", pts, pts), 1e-24)
     # AᵀA and Σ σ_i² a_i a_iᵀ for rows a_i = (1, -s_i), summed directly
     m, s1, s2 = float(s.size), float(s.sum()), float(s @ s)
+    v0, v1, v2 = float(var_e.sum()), float(var_e @ s), float(var_e @ (s * s))
     det = m * s2 - s1 * s1
     info_inv = (np.array([[s2, s1], [s1, m]]) / det if det > 1e-12 * max(m * s2, 1e-300)
                 else np.linalg.pinv(np.array([[m, -s1], [-s1, s2]])))
-    v0, v1, v2 = float(var_e.sum()), float(var_e @ s), float(var_e @ (s * s))
     return info_inv @ np.array([[v0, -v1], [-v1, v2]]) @ info_inv
 
 
@@ -197,14 +206,15 @@ def segment_from_points(points: np.ndarray, params: ExtractionParams = Extractio
     """A segment fitted to points (n, 2), sensor frame, m; endpoints are the extreme points projected."""
     pts = np.asarray(points, float)
     rho, alpha = fit_line(pts, params.fit)
-    n = np.array([math.cos(alpha), math.sin(alpha)])
-    t = np.array([-n[1], n[0]])
-    s = pts @ t
+    proj = _projections(pts, alpha)
+    s = proj[:, 1]
     # Start and end: the first and last point along the line, projected onto it (seed 001 §4.2.2)
-    ends = rho * n + np.array([s.min(), s.max()])[:, None] * t
-    if s.argmin() > s.argmax():   # keep beam order: the first beam's end first
+    lo, hi = int(s.argmin()), int(s.argmax())
+    c, sn = math.cos(alpha), math.sin(alpha)
+    ends = np.array([[rho * c - s[lo] * sn, rho * sn + s[lo] * c], [rho * c - s[hi] * sn, rho * sn + s[hi] * c]])
+    if lo > hi:   # keep beam order: the first beam's end first
         ends = ends[::-1]
-    cov = line_covariance(pts, rho, alpha, params.range_sigma_m)
+    cov = _line_covariance(pts, proj, params.range_sigma_m)
     return LineSegment(rho, alpha, ends, cov, int(pts.shape[0]))
 
 
@@ -272,14 +282,14 @@ def _split(pts: np.ndarray, idx: np.ndarray, split_m: float, min_points: int) ->
         if cur.size < 3:
             out.append(cur)
             continue
-        a, b = pts[cur[0]], pts[cur[-1]]
-        chord = b - a
-        length = math.hypot(*chord)
-        rel = pts[cur] - a
+        # Pieces of a cluster are runs of consecutive beams: a slice, not a gather
+        rel = pts[cur[0]:cur[-1] + 1] - pts[cur[0]]
+        cx, cy = rel[-1]
+        length = math.hypot(cx, cy)
         if length < 1e-9:
             dist = np.hypot(rel[:, 0], rel[:, 1])
         else:
-            dist = np.abs(rel[:, 0] * chord[1] - rel[:, 1] * chord[0]) / length
+            dist = np.abs(rel @ (cy / length, -cx / length))
         j = int(dist.argmax())
         if dist[j] <= split_m or j == 0 or j == cur.size - 1:
             out.append(cur)
@@ -364,11 +374,11 @@ def _merge(items: list[tuple[LineSegment, np.ndarray]], pts: np.ndarray,
 
 def _collinear(a: LineSegment, b: LineSegment, params: ExtractionParams) -> bool:
     """Same line within the two fits' uncertainty plus the merge tolerances, extents close along it."""
-    d_alpha = float(wrap_angle(a.alpha - b.alpha))
+    d_alpha = math.remainder(a.alpha - b.alpha, 2.0 * math.pi)
     d_rho = a.rho - b.rho
     b_cov = b.covariance
     if abs(d_alpha) > math.pi / 2:   # the same line seen with the normal flipped (ρ near 0)
-        d_alpha = float(wrap_angle(d_alpha + math.pi))
+        d_alpha = math.remainder(d_alpha + math.pi, 2.0 * math.pi)
         d_rho = a.rho + b.rho
         b_cov = b_cov * np.array([[1.0, -1.0], [-1.0, 1.0]])
     # Mahalanobis distance of (d_rho, d_alpha) under the summed 2x2 covariance, in closed form
