@@ -1,4 +1,4 @@
-"""The ``cairn`` command: ``cairn serve``, ``cairn replay``, ``cairn evaluate``, ``cairn bench slam|pso``.
+"""The ``cairn`` command: ``cairn serve``, ``cairn replay``, ``cairn evaluate``, ``cairn bench slam|pso|...``.
 
 Each subcommand is a pure function (``serve``, ``replay``, ``evaluate``,
 :func:`clients.bench_slam.bench_slam`, :func:`clients.bench_pso.bench_pso`) plus a thin
@@ -258,6 +258,19 @@ def _bench_localise_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_corridors_command(args: argparse.Namespace) -> int:
+    # Imported here: the bench code loads only for this command
+    from clients.bench_corridors import DRIVES, bench_corridors
+
+    unknown = [d for d in args.drives if d not in DRIVES]
+    if unknown:
+        raise SystemExit(f"--drives: {', '.join(unknown)} not one of {', '.join(DRIVES)}")
+    report = bench_corridors(drives=args.drives, levels=args.levels, seeds=args.seeds,
+                             config=parse_config(args.config), emit=lambda line: print(line, flush=True))
+    print(json.dumps(report["summary"]))
+    return 0
+
+
 def _bench_load_command(args: argparse.Namespace) -> int:
     # Imported here: the bench code loads only for this command
     from clients.loadgen import bench_load
@@ -355,6 +368,22 @@ def _add_bench_commands(commands) -> None:
     p.add_argument("--mapping-config", default=None, metavar="JSON_OR_PATH",
                    help="the mapping session's config, JSON or file (default: the defaults)")
     p.set_defaults(run=_bench_localise_command)
+    p = benches.add_parser(
+        "corridors", help="laps of the simulator's bare 50 x 30 m ring corridor: ATE against its truth",
+        description="A building type the shared logs do not cover: plain corridor walls, door frames the only "
+                    "features along them, a scan every 0.8 m. Drives of 1.3 laps (266 scans, a corner turned "
+                    "after the return) and 1.2 laps (228 scans, back in the first corridor, no corner again). "
+                    "Prints a row per run (ATE after and before settling, the odometry's, loops accepted, "
+                    "wide searches in a bare corridor, wall time), a mean per drive and level, and last one "
+                    "JSON object with those means.")
+    p.add_argument("--drives", type=_name_list, default=["1.3", "1.2"], metavar="D,D",
+                   help="laps: 1.3 and/or 1.2 (default both)")
+    p.add_argument("--levels", type=_name_list, default=["medium", "high"], metavar="L,L",
+                   help="odometry noise levels, as noisy_odometry.py's (default medium,high)")
+    p.add_argument("--seeds", type=_int_list, default=[1, 2, 3, 4], metavar="S,S", help="(default 1,2,3,4)")
+    p.add_argument("--config", default=None, metavar="JSON_OR_PATH",
+                   help="session config, JSON or file (default: the defaults)")
+    p.set_defaults(run=_bench_corridors_command)
     p = benches.add_parser(
         "spots", help="seed 001 ch. 5: the seed's EKF and UKF vs Cairn's factor graph on camera-spot measurements",
         description="Monte-Carlo runs of the seed's 5 m x 5 m room simulation (Table 1, its Q and R, true and "

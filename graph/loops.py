@@ -72,7 +72,7 @@ class LoopCloser:
         self._pending: list[LoopMatch] = []
         self._last: LoopMatch | None = None        # the last loop accepted (paces the search)
         self._anchor: LoopMatch | None = None      # the last one that pins both axes (bounds the drift)
-        self._local_maps: dict[tuple, tuple] = {}   # (j, half) -> (reference, grids or None, conditioning)
+        self._local_maps: dict[tuple, tuple] = {}   # (j, half) -> (reference, grids or None, (conditioning, along-track axis))
         self._last_wide_search = -10**9
         self._last_failure = -10**9
         self.last_reason = ""                     # why the last verification failed (diagnostics)
@@ -140,15 +140,18 @@ class LoopCloser:
         ref_pts = self._local_points(key, k, chain, scans)
         if ref_pts is None:
             return None
-        reference, _, conditioning = self._local_maps[key]
+        reference, _, (conditioning, along_axis) = self._local_maps[key]
         wide = win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad
-        if wide and conditioning < cfg.min_conditioning:
-            # A wide search in a map that does not pin down both axes (a corridor) aliases
-            self.last_reason = f"map conditioning {conditioning:.3f}"
+        # A wide search in a map that does not pin down both axes (a bare corridor) slides along it:
+        # it may only say where across the corridor and in which heading k is
+        corridor_search = wide and conditioning < cfg.min_conditioning
+        if corridor_search:
             self.counters.ill_conditioned += 1
-            return None
+            if not (cfg.corridor_searches and cfg.corridor_loops):
+                self.last_reason = f"map conditioning {conditioning:.3f}"
+                return None
         res = None
-        if win_xy <= cfg.icp_first_m and win_th <= cfg.icp_first_rad:
+        if win_xy <= cfg.icp_first_m and win_th <= cfg.icp_first_rad and not corridor_search:
             # Moderate uncertainty: ICP from the estimate first; the correlative search only if it fails
             res = self._refine(source, reference, guess, wide)
             if res is not None and wide:
@@ -165,7 +168,8 @@ class LoopCloser:
             # a far search works on a 0.1 m lattice (ICP refines it): a quarter of the cells
             grid, coarse = self._grids(key, ref_pts, 0.1 if far else 0.05, 4)
             corr = search(source, grid, guess, win_xy, win_th, coarse_factor=4,
-                          step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse)
+                          step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse,
+                          along_axis=along_axis if corridor_search else None)
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
                 self.last_reason = f"correlative score {corr.score:.2f} runner-up {corr.runner_up:.2f}"
                 self.counters.rejected += 1
@@ -177,7 +181,7 @@ class LoopCloser:
             self.counters.rejected += 1
             return None
         self.counters.verified += 1
-        if self._is_corridor(res, wide):
+        if corridor_search or self._is_corridor(res, wide):
             self.counters.corridor += 1
             measurement, information = without_along_track(res.pose, res.information, guess)
             return LoopMatch(j, k, measurement, inverse_psd(information) * self.inflation, guess, res, corridor=True)
@@ -209,7 +213,7 @@ class LoopCloser:
 
     def _grids(self, key: tuple, ref_pts: np.ndarray, resolution_m: float, coarse_factor: int):
         """Likelihood grid of a local map and its max-pooled coarse version (both cached)."""
-        reference, grids, conditioning = self._local_maps[key]
+        reference, grids, shape = self._local_maps[key]
         grids = dict(grids or {})
         if resolution_m not in grids:
             # cells beyond the map score 0 either way, so a small margin suffices
@@ -217,7 +221,7 @@ class LoopCloser:
                                                         sigma_m=resolution_m, margin_m=1.0)
         if (resolution_m, coarse_factor) not in grids:
             grids[(resolution_m, coarse_factor)] = coarse_grid(grids[resolution_m], coarse_factor)
-        self._local_maps[key] = (reference, grids, conditioning)
+        self._local_maps[key] = (reference, grids, shape)
         return grids[resolution_m], grids[(resolution_m, coarse_factor)]
 
     def _local_points(self, key: tuple, k: int, chain: np.ndarray, scans: list[OrientedScan]):
@@ -234,7 +238,9 @@ class LoopCloser:
         if reference.size < 3 * self.icp.min_inliers:
             return None
         n = reference.normals[reference.planar]
-        self._local_maps[key] = (reference, None, _conditioning(n.T @ n))
+        scatter = n.T @ n
+        # (conditioning, along-track axis): the walls' normals point across a corridor
+        self._local_maps[key] = (reference, None, (_conditioning(scatter), np.linalg.eigh(scatter)[1][:, 0]))
         return reference.points
 
     def gate(self, m: LoopMatch, poses: np.ndarray, drift_var: np.ndarray) -> list[LoopMatch]:

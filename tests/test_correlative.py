@@ -60,3 +60,36 @@ def test_likelihood_grid_peaks_on_the_points():
     far = np.floor((ref_pts.mean(axis=0) + np.array([100.0, 0.0]) - grid.origin_xy) / grid.resolution_m)
     assert grid.lookup(far.astype(int)[None])[0] == 0.0
     assert grid.values.min() >= 0.0 and grid.values.max() <= 1.0
+
+
+def _wall(y: float, x0: float = -20.0, x1: float = 20.0, step: float = 0.05) -> np.ndarray:
+    x = np.arange(x0, x1, step)
+    return np.column_stack([x, np.full_like(x, y)])
+
+
+CORRIDOR_SCAN = np.vstack([_wall(-1.0, -8.0, 8.0, 0.1), _wall(1.0, -8.0, 8.0, 0.1)])   # seen from (0, 0, 0)
+GUESS = np.array([3.0, 0.6, 0.05])       # 3 m along the corridor, 0.6 m across, 3° off
+
+
+def _corridor_search(reference: np.ndarray, along_axis):
+    grid = build_likelihood_grid(reference, resolution_m=0.1, sigma_m=0.1, margin_m=1.0)
+    return search(CORRIDOR_SCAN, grid, GUESS, 6.0, 0.3, step_theta_rad=np.radians(2.0), along_axis=along_axis)
+
+
+def test_a_corridor_search_finds_the_cross_track_offset_and_heading_unambiguously():
+    """In one bare corridor every position along it scores the same: a full search calls the
+    winner ambiguous (its runner-up is the same corridor further along), a search along the
+    corridor's axis sees one answer across it and in heading."""
+    corridor = np.vstack([_wall(-1.0), _wall(1.0)])
+    full = _corridor_search(corridor, None)
+    across = _corridor_search(corridor, np.array([1.0, 0.0]))
+    assert full.runner_up > 0.95 * full.score
+    assert abs(across.pose[1]) < 0.1 and abs(across.pose[2]) < np.radians(1.5)
+    assert across.runner_up < 0.6 * across.score
+
+
+def test_a_parallel_corridor_in_the_window_is_an_ambiguity_across_it():
+    """Two corridors 5 m apart both in the window: the search along their axis must not pick one."""
+    two = np.vstack([_wall(-1.0), _wall(1.0), _wall(4.0), _wall(6.0)])
+    across = _corridor_search(two, np.array([1.0, 0.0]))
+    assert across.runner_up > 0.95 * across.score

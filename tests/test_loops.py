@@ -285,12 +285,14 @@ def corridor() -> Keyframes:
     return Keyframes(poses, path_m, scans)
 
 
-def corridor_loop(corridor: Keyframes, **loop_options):
-    """Verify the second pass's keyframe at x = 0 from an estimate 0.2 m along, 0.1 m across and 1.5° off."""
+def corridor_loop(corridor: Keyframes, offset=(0.2, 0.1, np.radians(1.5)), drift_rate=DRIFT_CORRIDOR,
+                  **loop_options):
+    """Verify the second pass's keyframe at x = 0 from an estimate ``offset`` off (along, across, heading;
+    by default 0.2 m, 0.1 m and 1.5°), the estimate's uncertainty growing at ``drift_rate``."""
     k = 64 + 32
     est = corridor.poses.copy()
-    est[k] = compose(corridor.poses[k], np.array([0.2, 0.1, np.radians(1.5)]))
-    drift = corridor.drift_var(DRIFT_CORRIDOR)
+    est[k] = compose(corridor.poses[k], np.asarray(offset, float))
+    drift = corridor.drift_var(drift_rate)
     lc = closer(**loop_options)
     j = lc.propose(k, est, corridor.path_m, drift)
     assert j is not None and j < 64
@@ -314,6 +316,29 @@ def test_a_corridor_loop_corrects_across_and_in_heading_but_not_along(corridor):
     assert cross_sigma < 0.05 and np.sqrt(evals[1]) < 0.05
     # The gate judges it on what it measured: the 0.2 m along-track offset is not a "large correction"
     assert lc.gate(m, corridor.poses, corridor.drift_var(DRIFT_CORRIDOR)) == [m]
+
+
+def corridor_search(corridor: Keyframes, **loop_options):
+    """A wide search: the estimate vague, and 2 m along, 0.5 m across and 5° off."""
+    return corridor_loop(corridor, (2.0, 0.5, np.radians(5.0)), DRIFT_VAGUE, **loop_options)
+
+
+def test_a_wide_search_in_a_bare_corridor_closes_across_it_and_in_heading(corridor):
+    """A wide search could slide anywhere along the corridor: it searches across it and in heading only,
+    and the loop keeps the estimate's along-track offset."""
+    lc, m = corridor_search(corridor)
+    assert m is not None and m.corridor, lc.last_reason
+    assert lc.counters.ill_conditioned == 1
+    truth = between(corridor.poses[m.j], corridor.poses[m.k])
+    assert abs(m.measurement[1] - truth[1]) < 0.03
+    assert abs(np.degrees(wrap_angle(m.measurement[2] - truth[2]))) < 0.5
+    assert m.measurement[0] == pytest.approx(m.guess[0], abs=0.02) and abs(m.guess[0] - truth[0]) > 1.5
+
+
+def test_wide_corridor_searches_can_be_switched_off(corridor):
+    lc, m = corridor_search(corridor, corridor_searches=False)
+    assert m is None and "conditioning" in lc.last_reason
+    assert (lc.counters.ill_conditioned, lc.counters.corridor) == (1, 0)
 
 
 def test_corridor_loops_can_be_switched_off(corridor):

@@ -242,10 +242,25 @@ def test_empty_pipeline_snapshot():
 
 def test_a_long_loop_round_a_bare_ring_corridor_closes():
     # 198 m round an office floor's ring corridor: the odometry ends metres out, and a wide search
-    # in a bare corridor could slide along it, so it is refused until the door frames pin a revisit
+    # in a bare corridor could slide along it, so it closes the loop across it and in heading only
     run, pipeline, _ = settled_ring()             # the defaults
     loops = pipeline.status()["loop_closures"]
     assert loops["ill_conditioned"] > 0 and loops["accepted"] > 0 and loops["retracted"] == 0, loops
     odometry = aligned_ate_rmse(run.true_poses, run.odom_poses)
     slam = aligned_ate_rmse(run.true_poses, pipeline.snapshot().poses)
-    assert odometry > 3.0 and slam < 0.3 and slam < 0.05 * odometry, (slam, odometry)   # here 0.185 / 5.62 m
+    assert odometry > 3.0 and slam < 0.3 and slam < 0.05 * odometry, (slam, odometry)   # here 0.186 / 5.62 m
+
+
+def test_corridor_searches_close_a_loop_that_no_corner_confirms():
+    """1.2 laps of the ring: back in the first corridor, the robot never reaches a corner again. Wide
+    searches refused in bare corridors close no loop at all; searching across the corridor and in
+    heading closes it there (corridor loops only: the along-track drift stays)."""
+    run, off, _ = settled_ring(corridor_searches=False, seed=1, n_scans=228)
+    _, on, _ = settled_ring(corridor_searches=True, seed=1, n_scans=228)
+    loops_off, loops_on = off.status()["loop_closures"], on.status()["loop_closures"]
+    assert loops_off["accepted"] == 0 and loops_off["ill_conditioned"] > 0, loops_off
+    assert loops_on["accepted"] > 0 and loops_on["retracted"] == 0, loops_on
+    assert loops_on["corridor"] >= loops_on["accepted"], loops_on
+    ate_off = aligned_ate_rmse(run.true_poses, off.snapshot().poses)
+    ate_on = aligned_ate_rmse(run.true_poses, on.snapshot().poses)
+    assert ate_on < 0.75 * ate_off, (ate_on, ate_off)          # here 0.151 against 0.236 m

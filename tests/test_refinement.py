@@ -64,8 +64,10 @@ def test_a_second_settle_only_refines_new_keyframes(two_laps):
 
 
 def test_corridor_matches_refine_across_the_corridor_and_in_heading_only():
-    run, on, before = settled_ring(corridor_constraints=True)
-    _, off, _ = settled_ring(corridor_constraints=False)
+    # Wide searches in the bare corridor refused, so that the corridor is left to the refinement
+    # (with them, corridor loops fix most of it first: tests/test_pipeline.py)
+    run, on, before = settled_ring(corridor_constraints=True, corridor_searches=False)
+    _, off, _ = settled_ring(corridor_constraints=False, corridor_searches=False)
     s_on, s_off = on.status()["refinement"], off.status()["refinement"]
     assert s_off["corridor"] == 0 and s_on["corridor"] >= 10, (s_on, s_off)
     # the matches that pin both axes are the same either way

@@ -34,25 +34,28 @@ def scan_pair(walls: np.ndarray, ref2map, ref2src, rng: np.random.Generator, **s
     return ref, src
 
 
-def ring_laps(seed: int = 2) -> SimRun:
+def ring_laps(seed: int = 2, n_scans: int = 266) -> SimRun:
     """198 m (1.3 laps) round the 50 x 30 m ring corridor at medium noise, a scan every 0.8 m.
 
     Seed 2's odometry ends 5.6 m out (ATE); its corridors are bare walls but for door frames.
     """
-    return simulate_run(ring_corridor(), 266, np.random.default_rng(seed), "medium",
+    return simulate_run(ring_corridor(), n_scans, np.random.default_rng(seed), "medium",
                         scan_period_s=1.6, turn_rate_rad_s=0.3, max_range_m=30.0)
 
 
 @lru_cache(maxsize=None)
-def settled_ring(corridor_constraints: bool = True):
-    """``ring_laps()`` through a pipeline (defaults but ``refinement.corridor_constraints``), then settled:
+def settled_ring(corridor_constraints: bool = True, corridor_searches: bool = True, seed: int = 2,
+                 n_scans: int = 266):
+    """``ring_laps(seed)`` (its first ``n_scans``) through a pipeline, defaults but
+    ``refinement.corridor_constraints`` and ``loop_closure.corridor_searches``, then settled:
     (run, pipeline, ATE before settling). Cached: the tests that share it only read it."""
     from clients.evaluate import aligned_ate_rmse
     from graph.config import SessionConfig
     from graph.pipeline import SlamPipeline
 
-    run = ring_laps()
-    pipeline = SlamPipeline(SessionConfig(refinement={"corridor_constraints": corridor_constraints}))
+    run = ring_laps(seed, n_scans)
+    pipeline = SlamPipeline(SessionConfig(refinement={"corridor_constraints": corridor_constraints},
+                                          loop_closure={"corridor_searches": corridor_searches}))
     feed_run(pipeline, run)
     before = aligned_ate_rmse(run.true_poses, pipeline.snapshot().poses)
     pipeline.settle()
