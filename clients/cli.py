@@ -262,10 +262,11 @@ def _bench_corridors_command(args: argparse.Namespace) -> int:
     # Imported here: the bench code loads only for this command
     from clients.bench_corridors import DRIVES, bench_corridors
 
-    unknown = [d for d in args.drives if d not in DRIVES]
+    drives = args.drives or list(DRIVES)
+    unknown = [d for d in drives if d not in DRIVES]
     if unknown:
         raise SystemExit(f"--drives: {', '.join(unknown)} not one of {', '.join(DRIVES)}")
-    report = bench_corridors(drives=args.drives, levels=args.levels, seeds=args.seeds,
+    report = bench_corridors(drives=drives, levels=args.levels, seeds=args.seeds,
                              config=parse_config(args.config), emit=lambda line: print(line, flush=True))
     print(json.dumps(report["summary"]))
     return 0
@@ -369,15 +370,16 @@ def _add_bench_commands(commands) -> None:
                    help="the mapping session's config, JSON or file (default: the defaults)")
     p.set_defaults(run=_bench_localise_command)
     p = benches.add_parser(
-        "corridors", help="laps of the simulator's bare 50 x 30 m ring corridor: ATE against its truth",
+        "corridors", help="laps of the simulator's bare ring corridors: ATE against its truth",
         description="A building type the shared logs do not cover: plain corridor walls, door frames the only "
-                    "features along them, a scan every 0.8 m. Drives of 1.3 laps (266 scans, a corner turned "
-                    "after the return) and 1.2 laps (228 scans, back in the first corridor, no corner again). "
-                    "Prints a row per run (ATE after and before settling, the odometry's, loops accepted, "
-                    "wide searches in a bare corridor, wall time), a mean per drive and level, and last one "
-                    "JSON object with those means.")
-    p.add_argument("--drives", type=_name_list, default=["1.3", "1.2"], metavar="D,D",
-                   help="laps: 1.3 and/or 1.2 (default both)")
+                    "features along them, a scan every 0.8 m. Drives (clients/bench_corridors.py): 1.3 and 1.2 "
+                    "laps of a 50 x 30 m ring (after 1.2 laps the robot is back in its first corridor and "
+                    "reaches no corner again), 1.3 and 2.2 laps of a 50 x 8 m ring whose long corridors run "
+                    "parallel 6 m apart. Prints a row per run (ATE after and before settling, the odometry's, "
+                    "loops accepted, wide searches in a bare corridor, wall time), a mean per drive and level, "
+                    "and last one JSON object with those means.")
+    p.add_argument("--drives", type=_name_list, default=None, metavar="D,D",
+                   help="1.3, 1.2, narrow-1.3, narrow-2.2 (default all)")
     p.add_argument("--levels", type=_name_list, default=["medium", "high"], metavar="L,L",
                    help="odometry noise levels, as noisy_odometry.py's (default medium,high)")
     p.add_argument("--seeds", type=_int_list, default=[1, 2, 3, 4], metavar="S,S", help="(default 1,2,3,4)")

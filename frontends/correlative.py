@@ -63,7 +63,7 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
            step_theta_rad: float = np.radians(1.0), coarse_factor: int = 4, max_points: int = 100,
            coarse: np.ndarray | None = None, top_k: int = 8,
            ambiguity_m: float = 1.0, ambiguity_rad: float = np.radians(10.0),
-           along_axis: np.ndarray | None = None) -> CorrelativeResult:
+           heading_only: bool = False) -> CorrelativeResult:
     """Best pose of source points (n, 2) within guess ± window, on the grid's lattice.
 
     All rotations and coarse translations are scored in one vectorised gather.
@@ -71,12 +71,10 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     The runner-up is the best refined candidate at least ``ambiguity_m`` or
     ``ambiguity_rad`` away from the winner: a second, distinct explanation.
 
-    ``along_axis`` (2,), a corridor's direction in the grid's frame: the search is for the
-    cross-track offset and the heading only. Every position along the corridor scores about
-    the same, so the coarse candidates are the best per (rotation, cross-track cell) -- otherwise
-    the ridge of the right corridor fills them and a parallel corridor is never scored -- and
-    the runner-up is the best candidate ``ambiguity_m`` away across the corridor (or
-    ``ambiguity_rad`` in heading); the winner's along-track position means nothing.
+    ``heading_only``: only the winner's heading counts (a bare corridor, where every position
+    along it -- and in a parallel corridor -- scores about the same). The coarse candidates are
+    then the best per rotation, since otherwise the ridge of equal positions fills them, and the
+    runner-up is the best candidate ``ambiguity_rad`` away in heading.
     """
     guess = np.asarray(guess, float)
     src = source[:: max(1, int(np.ceil(source.shape[0] / max_points)))]
@@ -90,11 +88,13 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     dx, dy = (a.ravel() for a in np.meshgrid(steps, steps, indexing="xy"))
     cx, cy = _cells(src, thetas, guess[:2], grid)                          # (T, n)
     scores = _window_scores(coarse, cx, cy, dx, dy)                        # (T, K)
-    if along_axis is None:
-        order = np.argsort(scores, axis=None)[::-1][:top_k]
+    if heading_only:
+        # The best offset of each rotation, best rotations first
+        best_offset = scores.argmax(axis=1)
+        rotations = np.argsort(scores[np.arange(scores.shape[0]), best_offset])[::-1][:top_k]
+        order = np.ravel_multi_index((rotations, best_offset[rotations]), scores.shape)
     else:
-        cross_axis = np.array([-along_axis[1], along_axis[0]], float)
-        order = _best_across(scores, np.round((dx * cross_axis[0] + dy * cross_axis[1]) / coarse_factor), top_k)
+        order = np.argsort(scores, axis=None)[::-1][:top_k]
     # Fine: full-resolution lattice around the best coarse cells, half-step rotations; all the
     # candidates in one gather: (candidate, rotation, offset)
     r = coarse_factor // 2
@@ -115,26 +115,11 @@ def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, 
     # Ambiguity: the best refined candidate clearly away from the winner
     runner = 0.0
     for s_, p_ in results[1:]:
-        d = p_[:2] - top_pose[:2]
-        apart = np.hypot(*d) if along_axis is None else abs(d @ cross_axis)
-        if apart > ambiguity_m or abs(p_[2] - top_pose[2]) > ambiguity_rad:
+        apart = not heading_only and np.hypot(*(p_[:2] - top_pose[:2])) > ambiguity_m
+        if apart or abs(p_[2] - top_pose[2]) > ambiguity_rad:
             runner = s_
             break
     return CorrelativeResult(top_pose, top_score, runner)
-
-
-def _best_across(scores: np.ndarray, cross_bins: np.ndarray, top_k: int) -> np.ndarray:
-    """Flat indices into scores (T, K) of the ``top_k`` best cells that differ in rotation or in
-    cross-track bin (cross_bins (K,)): each (rotation, bin) keeps only its best offset."""
-    _, bins = np.unique(cross_bins, return_inverse=True)
-    t_idx = np.repeat(np.arange(scores.shape[0]), scores.shape[1])
-    groups = t_idx * (bins.max() + 1) + np.tile(bins, scores.shape[0])
-    flat = scores.ravel()
-    # Best first, then the first cell of each group: that group's best
-    order = np.argsort(flat)[::-1]
-    _, first = np.unique(groups[order], return_index=True)
-    best = order[np.sort(first)]
-    return best[:top_k]
 
 
 def _cells(source: np.ndarray, thetas: np.ndarray, t: np.ndarray, grid: LikelihoodGrid):

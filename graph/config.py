@@ -122,11 +122,11 @@ class LoopClosure(_Strict):
     chain_sigma_scale: float = Field(
         2.0, ge=1, description="drift along a chain is partly systematic (wheel scale): widen its random-walk sigma")
     min_conditioning: float = Field(
-        0.1, ge=0, le=1, description="a wide search in a map less conditioned than this (a bare corridor) "
-                                     "may slide along it: it searches across the corridor and in heading only")
+        0.1, ge=0, le=1, description="a wide search in a map less conditioned than this (a bare corridor) may "
+                                     "slide along it, or across it into a parallel one: it closes in heading only")
     corridor_searches: bool = Field(
-        True, description="wide searches in a bare corridor close the loop across it and in heading (with "
-                          "corridor_loops); off: they are refused until a map constrains both axes")
+        True, description="wide searches in a bare corridor close the loop in heading only (with corridor_loops); "
+                          "off: they are refused until a map constrains both axes")
     corridor_loops: bool = Field(
         True, description="a match that leaves the direction of a corridor free still closes the loop across it "
                           "and in heading (its along-track part dropped); off: such matches are refused")

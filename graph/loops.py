@@ -72,7 +72,7 @@ class LoopCloser:
         self._pending: list[LoopMatch] = []
         self._last: LoopMatch | None = None        # the last loop accepted (paces the search)
         self._anchor: LoopMatch | None = None      # the last one that pins both axes (bounds the drift)
-        self._local_maps: dict[tuple, tuple] = {}   # (j, half) -> (reference, grids or None, (conditioning, along-track axis))
+        self._local_maps: dict[tuple, tuple] = {}   # (j, half) -> (reference, grids or None, conditioning)
         self._last_wide_search = -10**9
         self._last_failure = -10**9
         self.last_reason = ""                     # why the last verification failed (diagnostics)
@@ -140,10 +140,10 @@ class LoopCloser:
         ref_pts = self._local_points(key, k, chain, scans)
         if ref_pts is None:
             return None
-        reference, _, (conditioning, along_axis) = self._local_maps[key]
+        reference, _, conditioning = self._local_maps[key]
         wide = win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad
-        # A wide search in a map that does not pin down both axes (a bare corridor) slides along it:
-        # it may only say where across the corridor and in which heading k is
+        # A wide search in a map that does not pin down both axes (a bare corridor) slides along it,
+        # and across it to any parallel corridor in the window: it may only say k's heading
         corridor_search = wide and conditioning < cfg.min_conditioning
         if corridor_search:
             self.counters.ill_conditioned += 1
@@ -169,7 +169,7 @@ class LoopCloser:
             grid, coarse = self._grids(key, ref_pts, 0.1 if far else 0.05, 4)
             corr = search(source, grid, guess, win_xy, win_th, coarse_factor=4,
                           step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse,
-                          along_axis=along_axis if corridor_search else None)
+                          heading_only=corridor_search)
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
                 self.last_reason = f"correlative score {corr.score:.2f} runner-up {corr.runner_up:.2f}"
                 self.counters.rejected += 1
@@ -181,7 +181,14 @@ class LoopCloser:
             self.counters.rejected += 1
             return None
         self.counters.verified += 1
-        if corridor_search or self._is_corridor(res, wide):
+        if corridor_search:
+            # Across the corridor a parallel one aliases as well as the right one (it is not in j's
+            # local map to compete: a narrow ring closed the wrong way, 2 m ATE), so only the heading
+            # is kept
+            self.counters.corridor += 1
+            measurement, information = heading_only(res.pose, res.information, guess)
+            return LoopMatch(j, k, measurement, inverse_psd(information) * self.inflation, guess, res, corridor=True)
+        if self._is_corridor(res, wide):
             self.counters.corridor += 1
             measurement, information = without_along_track(res.pose, res.information, guess)
             return LoopMatch(j, k, measurement, inverse_psd(information) * self.inflation, guess, res, corridor=True)
@@ -213,7 +220,7 @@ class LoopCloser:
 
     def _grids(self, key: tuple, ref_pts: np.ndarray, resolution_m: float, coarse_factor: int):
         """Likelihood grid of a local map and its max-pooled coarse version (both cached)."""
-        reference, grids, shape = self._local_maps[key]
+        reference, grids, conditioning = self._local_maps[key]
         grids = dict(grids or {})
         if resolution_m not in grids:
             # cells beyond the map score 0 either way, so a small margin suffices
@@ -221,7 +228,7 @@ class LoopCloser:
                                                         sigma_m=resolution_m, margin_m=1.0)
         if (resolution_m, coarse_factor) not in grids:
             grids[(resolution_m, coarse_factor)] = coarse_grid(grids[resolution_m], coarse_factor)
-        self._local_maps[key] = (reference, grids, shape)
+        self._local_maps[key] = (reference, grids, conditioning)
         return grids[resolution_m], grids[(resolution_m, coarse_factor)]
 
     def _local_points(self, key: tuple, k: int, chain: np.ndarray, scans: list[OrientedScan]):
@@ -238,9 +245,7 @@ class LoopCloser:
         if reference.size < 3 * self.icp.min_inliers:
             return None
         n = reference.normals[reference.planar]
-        scatter = n.T @ n
-        # (conditioning, along-track axis): the walls' normals point across a corridor
-        self._local_maps[key] = (reference, None, (_conditioning(scatter), np.linalg.eigh(scatter)[1][:, 0]))
+        self._local_maps[key] = (reference, None, _conditioning(n.T @ n))
         return reference.points
 
     def gate(self, m: LoopMatch, poses: np.ndarray, drift_var: np.ndarray) -> list[LoopMatch]:
@@ -322,6 +327,19 @@ def without_along_track(pose: np.ndarray, information: np.ndarray, guess: np.nda
     measurement = np.asarray(pose, float).copy()
     measurement[:2] -= along * float(along @ (measurement[:2] - np.asarray(guess, float)[:2]))
     return measurement, basis @ kept @ basis.T
+
+
+def heading_only(pose: np.ndarray, information: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A match as a constraint on heading only: the translation marginalised out (Schur complement)
+    and given CORRIDOR_ALONG_SIGMA_M in both axes, the measurement's translation the guess's.
+    pose, guess (3,) k in j's frame; information (3, 3) over (x, y, θ). Returns (measurement, information)."""
+    info = 0.5 * (information + information.T)
+    tt, tth = info[:2, :2], info[:2, 2]
+    kept = np.zeros((3, 3))
+    kept[:2, :2] = np.eye(2) / CORRIDOR_ALONG_SIGMA_M ** 2
+    kept[2, 2] = max(float(info[2, 2] - tth @ np.linalg.solve(tt + 1e-12 * np.eye(2), tth)), 1e-12)
+    measurement = np.array([guess[0], guess[1], pose[2]], float)
+    return measurement, kept
 
 
 def _conditioning(scatter: np.ndarray) -> float:

@@ -71,25 +71,23 @@ CORRIDOR_SCAN = np.vstack([_wall(-1.0, -8.0, 8.0, 0.1), _wall(1.0, -8.0, 8.0, 0.
 GUESS = np.array([3.0, 0.6, 0.05])       # 3 m along the corridor, 0.6 m across, 3° off
 
 
-def _corridor_search(reference: np.ndarray, along_axis):
+def _corridor_search(reference: np.ndarray, heading_only: bool):
     grid = build_likelihood_grid(reference, resolution_m=0.1, sigma_m=0.1, margin_m=1.0)
-    return search(CORRIDOR_SCAN, grid, GUESS, 6.0, 0.3, step_theta_rad=np.radians(2.0), along_axis=along_axis)
+    return search(CORRIDOR_SCAN, grid, GUESS, 6.0, 0.3, step_theta_rad=np.radians(2.0), heading_only=heading_only)
 
 
-def test_a_corridor_search_finds_the_cross_track_offset_and_heading_unambiguously():
-    """In one bare corridor every position along it scores the same: a full search calls the
-    winner ambiguous (its runner-up is the same corridor further along), a search along the
-    corridor's axis sees one answer across it and in heading."""
+def test_in_a_bare_corridor_only_the_heading_is_unambiguous():
+    """Every position along a bare corridor scores the same: a full search calls its winner ambiguous
+    (the runner-up is the same corridor further along); its heading has no rival."""
     corridor = np.vstack([_wall(-1.0), _wall(1.0)])
-    full = _corridor_search(corridor, None)
-    across = _corridor_search(corridor, np.array([1.0, 0.0]))
+    full = _corridor_search(corridor, False)
+    heading = _corridor_search(corridor, True)
     assert full.runner_up > 0.95 * full.score
-    assert abs(across.pose[1]) < 0.1 and abs(across.pose[2]) < np.radians(1.5)
-    assert across.runner_up < 0.6 * across.score
+    assert abs(heading.pose[2]) < np.radians(1.5) and heading.runner_up < 0.6 * heading.score
 
 
-def test_a_parallel_corridor_in_the_window_is_an_ambiguity_across_it():
-    """Two corridors 5 m apart both in the window: the search along their axis must not pick one."""
+def test_a_parallel_corridor_leaves_the_heading_unambiguous():
+    """Two corridors 5 m apart both in the window: across, either explains the scan; in heading, the same."""
     two = np.vstack([_wall(-1.0), _wall(1.0), _wall(4.0), _wall(6.0)])
-    across = _corridor_search(two, np.array([1.0, 0.0]))
-    assert across.runner_up > 0.95 * across.score
+    heading = _corridor_search(two, True)
+    assert abs(heading.pose[2]) < np.radians(1.5) and heading.runner_up < 0.6 * heading.score

@@ -299,22 +299,16 @@ def corridor_loop(corridor: Keyframes, offset=(0.2, 0.1, np.radians(1.5)), drift
     return lc, lc.verify(j, k, est, corridor.poses, drift, corridor.scans, corridor.scans[k].points)
 
 
-def assert_across_and_heading_only(corridor: Keyframes, m, across_m: float, heading_deg: float, along_m: float,
-                                   guess_off_m: float):
-    """Across (y) and in heading the corridor loop found the truth; along (x) it kept the estimate's
-    guess (to ``along_m``), which is more than ``guess_off_m`` off."""
-    truth = between(corridor.poses[m.j], corridor.poses[m.k])
-    assert abs(m.measurement[1] - truth[1]) < across_m
-    assert abs(np.degrees(wrap_angle(m.measurement[2] - truth[2]))) < heading_deg
-    assert m.measurement[0] == pytest.approx(m.guess[0], abs=along_m) and abs(m.guess[0] - truth[0]) > guess_off_m
-
-
 def test_a_corridor_loop_corrects_across_and_in_heading_but_not_along(corridor):
     lc, m = corridor_loop(corridor)
     assert m is not None and m.corridor, lc.last_reason
     assert lc.counters.corridor == 1
-    assert_across_and_heading_only(corridor, m, across_m=0.02, heading_deg=0.3, along_m=0.005,
-                                   guess_off_m=0.15)
+    truth = between(corridor.poses[m.j], corridor.poses[m.k])
+    # Across (y) and in heading the match found the truth; along (x) it kept the estimate's guess
+    assert abs(m.measurement[1] - truth[1]) < 0.02
+    assert abs(np.degrees(wrap_angle(m.measurement[2] - truth[2]))) < 0.3
+    assert m.measurement[0] == pytest.approx(m.guess[0], abs=0.005)
+    assert abs(m.guess[0] - truth[0]) > 0.15
     # ... and says so: no information along the corridor, centimetres across it
     evals, evecs = np.linalg.eigh(m.covariance)
     assert np.sqrt(evals[-1]) > CORRIDOR_ALONG_SIGMA_M and abs(evecs[0, -1]) > 0.999   # along x
@@ -329,14 +323,18 @@ def corridor_search(corridor: Keyframes, **loop_options):
     return corridor_loop(corridor, (2.0, 0.5, np.radians(5.0)), DRIFT_VAGUE, **loop_options)
 
 
-def test_a_wide_search_in_a_bare_corridor_closes_across_it_and_in_heading(corridor):
-    """A wide search could slide anywhere along the corridor: it searches across it and in heading only,
-    and the loop keeps the estimate's along-track offset."""
+def test_a_wide_search_in_a_bare_corridor_closes_the_loop_in_heading_only(corridor):
+    """A wide search could slide anywhere along the corridor, and across it into a parallel one: the
+    loop corrects the heading and keeps the estimate's translation, with no information on it."""
     lc, m = corridor_search(corridor)
     assert m is not None and m.corridor, lc.last_reason
     assert lc.counters.ill_conditioned == 1
-    assert_across_and_heading_only(corridor, m, across_m=0.03, heading_deg=0.5, along_m=0.02,
-                                   guess_off_m=1.5)
+    truth = between(corridor.poses[m.j], corridor.poses[m.k])
+    assert abs(np.degrees(wrap_angle(m.measurement[2] - truth[2]))) < 0.5
+    assert abs(np.degrees(wrap_angle(m.guess[2] - truth[2]))) > 4.0
+    np.testing.assert_allclose(m.measurement[:2], m.guess[:2])
+    assert np.sqrt(np.linalg.eigvalsh(m.covariance[:2, :2])[0]) > CORRIDOR_ALONG_SIGMA_M
+    assert np.degrees(np.sqrt(m.covariance[2, 2])) < 1.0
 
 
 def test_wide_corridor_searches_can_be_switched_off(corridor):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import graph.loops
+from clients.bench_corridors import corridor_case
 from clients.evaluate import aligned_ate_rmse
 from clients.sim import l_shaped_floor, simulate_run
 from frontends.pose2d import wrap_angle
@@ -242,19 +243,18 @@ def test_empty_pipeline_snapshot():
 
 def test_a_long_loop_round_a_bare_ring_corridor_closes():
     # 198 m round an office floor's ring corridor: the odometry ends metres out, and a wide search
-    # in a bare corridor could slide along it, so it closes the loop across it and in heading only
+    # in a bare corridor could slide along it, so it closes the loop in heading only
     run, pipeline, _ = settled_ring()             # the defaults
     loops = pipeline.status()["loop_closures"]
     assert loops["ill_conditioned"] > 0 and loops["accepted"] > 0 and loops["retracted"] == 0, loops
     odometry = aligned_ate_rmse(run.true_poses, run.odom_poses)
     slam = aligned_ate_rmse(run.true_poses, pipeline.snapshot().poses)
-    assert odometry > 3.0 and slam < 0.3 and slam < 0.05 * odometry, (slam, odometry)   # here 0.186 / 5.62 m
+    assert odometry > 3.0 and slam < 0.3 and slam < 0.05 * odometry, (slam, odometry)   # here 0.178 / 5.62 m
 
 
 def test_corridor_searches_close_a_loop_that_no_corner_confirms():
     """1.2 laps of the ring: back in the first corridor, the robot never reaches a corner again. Wide
-    searches refused in bare corridors close no loop at all; searching across the corridor and in
-    heading closes it there (corridor loops only: the along-track drift stays)."""
+    searches refused in bare corridors close no loop at all; searched in heading only, they close it."""
     run, off, _ = settled_ring(corridor_searches=False, seed=1, n_scans=228)
     _, on, _ = settled_ring(corridor_searches=True, seed=1, n_scans=228)
     loops_off, loops_on = off.status()["loop_closures"], on.status()["loop_closures"]
@@ -263,4 +263,13 @@ def test_corridor_searches_close_a_loop_that_no_corner_confirms():
     assert loops_on["corridor"] >= loops_on["accepted"], loops_on
     ate_off = aligned_ate_rmse(run.true_poses, off.snapshot().poses)
     ate_on = aligned_ate_rmse(run.true_poses, on.snapshot().poses)
-    assert ate_on < 0.75 * ate_off, (ate_on, ate_off)          # here 0.151 against 0.236 m
+    assert ate_on < 0.75 * ate_off, (ate_on, ate_off)          # here 0.104 against 0.236 m
+
+
+def test_corridor_searches_keep_parallel_corridors_apart():
+    """2.2 laps of a 50 x 8 m ring: its long corridors run 6 m apart, and a wide search in one lands in
+    the other as well as in itself. Searching across as well as in heading closed it the wrong way
+    (ATE 2 m, loops retracted); in heading only, nothing is retracted and the map stays right."""
+    run = corridor_case("narrow-2.2", "medium", 1)
+    assert run["corridor_searches"] > 0 and run["loops_accepted"] > 0 and run["loops_retracted"] == 0, run
+    assert run["odometry_ate_m"] > 3.0 and run["ate_m"] < 0.15, run          # here 0.099 / 3.49 m
