@@ -1,13 +1,16 @@
-"""``cairn bench corridors``: laps of the simulator's bare ring corridors, ATE per drive, noise level and seed.
+"""``cairn bench corridors``: drives round the simulator's bare corridors, ATE per drive, noise level and seed.
 
-A building type neither shared log covers: a corridor round a closed block
-(:func:`clients.sim.ring_corridor`), plain walls with door frames the only features along it,
-a scan every 0.8 m, odometry drifting as ``noisy_odometry.py``'s levels do. Drives:
+A building type neither shared log covers: long corridors of plain walls, door frames the only
+features along them (:func:`clients.sim.ring_corridor`, a corridor round a closed block, and
+:func:`clients.sim.dead_end_corridor`), a scan every 0.8 m, odometry drifting as
+``noisy_odometry.py``'s levels do. Drives:
 
 - ``1.3``: 1.3 laps of a 50 × 30 m ring (266 scans, 198 m); the robot turns a corner after coming back;
 - ``1.2``: 1.2 laps of it (228 scans, 182 m); back in its first corridor, it never reaches a corner again;
 - ``narrow-1.3`` and ``narrow-2.2``: 1.3 and 2.2 laps of a 50 × 8 m ring (175 and 297 scans), whose
-  two long corridors run parallel 6 m apart: a search across a corridor can land in the other one.
+  two long corridors run parallel 6 m apart: a search across a corridor can land in the other one;
+- ``dead-end``: twice out and back along a 70 m corridor closed at both ends, rooms off one side
+  (:func:`clients.sim.dead_end_corridor`; 340 scans, 272 m): every revisit is in the corridor itself.
 
 Each run goes through a fresh pipeline with the given config, settles as a server does when the
 session goes idle, and is scored against the simulator's truth (SE(2)-aligned ATE, the same measure
@@ -20,16 +23,19 @@ from typing import Any, Callable
 
 import numpy as np
 
-# drive -> (the ring's height m, scans); every ring is 50 m wide with 2 m corridors
-DRIVES = {"1.3": (30.0, 266), "1.2": (30.0, 228), "narrow-1.3": (8.0, 175), "narrow-2.2": (8.0, 297)}
+# drive -> (floor plan, scans); the rings are 50 m wide with 2 m corridors
+DRIVES = {"1.3": ("ring", 266), "1.2": ("ring", 228), "narrow-1.3": ("narrow", 175), "narrow-2.2": ("narrow", 297),
+          "dead-end": ("dead-end", 340)}
 
 
-def ring_run(drive: str, level: str, seed: int):
-    """The simulated drive (``clients.sim.SimRun``) round the ring of ``DRIVES[drive]``."""
-    from clients.sim import ring_corridor, simulate_run
+def drive_run(drive: str, level: str, seed: int):
+    """The simulated drive (``clients.sim.SimRun``) of ``DRIVES[drive]``."""
+    from clients.sim import dead_end_corridor, ring_corridor, simulate_run
 
-    height_m, n_scans = DRIVES[drive]
-    return simulate_run(ring_corridor(height_m=height_m), n_scans, np.random.default_rng(seed), level,
+    plan_name, n_scans = DRIVES[drive]
+    plan = {"ring": lambda: ring_corridor(), "narrow": lambda: ring_corridor(height_m=8.0),
+            "dead-end": lambda: dead_end_corridor()}[plan_name]()
+    return simulate_run(plan, n_scans, np.random.default_rng(seed), level,
                         scan_period_s=1.6, turn_rate_rad_s=0.3, max_range_m=30.0)
 
 
@@ -40,7 +46,7 @@ def corridor_case(drive: str, level: str, seed: int, config: dict[str, Any] | No
     from graph.config import SessionConfig
     from graph.pipeline import SlamPipeline
 
-    run = ring_run(drive, level, seed)
+    run = drive_run(drive, level, seed)
     t0 = time.perf_counter()
     pipeline = SlamPipeline(SessionConfig.model_validate(dict(config or {})))
     for i, scan in enumerate(run.scans):
@@ -81,4 +87,4 @@ def bench_corridors(drives=tuple(DRIVES), levels=("medium", "high"), seeds=(1, 2
     return {"runs": rows, "summary": summary}
 
 
-__all__ = ["DRIVES", "bench_corridors", "corridor_case", "ring_run"]
+__all__ = ["DRIVES", "bench_corridors", "corridor_case", "drive_run"]

@@ -370,16 +370,16 @@ def _add_bench_commands(commands) -> None:
                    help="the mapping session's config, JSON or file (default: the defaults)")
     p.set_defaults(run=_bench_localise_command)
     p = benches.add_parser(
-        "corridors", help="laps of the simulator's bare ring corridors: ATE against its truth",
+        "corridors", help="drives round the simulator's bare corridors: ATE against its truth",
         description="A building type the shared logs do not cover: plain corridor walls, door frames the only "
                     "features along them, a scan every 0.8 m. Drives (clients/bench_corridors.py): 1.3 and 1.2 "
                     "laps of a 50 x 30 m ring (after 1.2 laps the robot is back in its first corridor and "
                     "reaches no corner again), 1.3 and 2.2 laps of a 50 x 8 m ring whose long corridors run "
-                    "parallel 6 m apart. Prints a row per run (ATE after and before settling, the odometry's, "
+                    "parallel 6 m apart, twice out and back along a 70 m dead-end corridor. Prints a row per run (ATE after and before settling, the odometry's, "
                     "loops accepted, wide searches in a bare corridor, wall time), a mean per drive and level, "
                     "and last one JSON object with those means.")
     p.add_argument("--drives", type=_name_list, default=None, metavar="D,D",
-                   help="1.3, 1.2, narrow-1.3, narrow-2.2 (default all)")
+                   help="1.3, 1.2, narrow-1.3, narrow-2.2, dead-end (default all)")
     p.add_argument("--levels", type=_name_list, default=["medium", "high"], metavar="L,L",
                    help="odometry noise levels, as noisy_odometry.py's (default medium,high)")
     p.add_argument("--seeds", type=_int_list, default=[1, 2, 3, 4], metavar="S,S", help="(default 1,2,3,4)")

@@ -192,6 +192,27 @@ def ring_corridor(width_m: float = 50.0, height_m: float = 30.0, corridor_m: flo
     return FloorPlan("ring_corridor", np.array(walls, float), route, closed=True)
 
 
+def dead_end_corridor(length_m: float = 70.0, corridor_m: float = 2.0, door_every_m: float = 9.0,
+                      door_m: float = 1.0, room_m: float = 4.0) -> FloorPlan:
+    """A corridor closed at both ends with rooms off one side, driven out and back along its centre line.
+
+    The south wall is plain; the north wall has a doorway every ``door_every_m`` (from 5 m in) into
+    a room ``room_m`` wide and deep. Every revisit is in the corridor itself: no corner but its two
+    end walls, seen down its length.
+    """
+    L, c = float(length_m), float(corridor_m)
+    doors = list(np.arange(5.0, L - 3.0, door_every_m))                 # offsets from (L, c) westwards
+    walls = [[0, 0, L, 0], [L, 0, L, c], [0, c, 0, 0]]
+    walls += _wall_with_doors((L, c), (0, c), doors, door_m)
+    half = room_m / 2
+    for x in doors:
+        cx = L - x
+        walls += [[cx - half, c, cx - half, c + room_m], [cx - half, c + room_m, cx + half, c + room_m],
+                  [cx + half, c + room_m, cx + half, c]]
+    route = np.array([[1.0, c / 2], [L - 1.0, c / 2]])
+    return FloorPlan("dead_end_corridor", np.array(walls, float), route, closed=False)
+
+
 def _wall_with_doors(a, b, door_offsets_m, door_m: float) -> list[list[float]]:
     """Segments of wall a→b with gaps of ``door_m`` centred at distances ``door_offsets_m`` from a."""
     a, b = np.asarray(a, float), np.asarray(b, float)

@@ -22,5 +22,5 @@ def test_cairn_bench_corridors_prints_a_row_per_run_and_ends_with_a_json_line(ca
 
 
 def test_an_unknown_drive_is_refused_by_name():
-    with pytest.raises(SystemExit, match="--drives: 2.0 not one of 1.3, 1.2, narrow-1.3, narrow-2.2"):
+    with pytest.raises(SystemExit, match="--drives: 2.0 not one of 1.3, 1.2, narrow-1.3, narrow-2.2, dead-end"):
         main(["bench", "corridors", "--drives", "2.0"])
