@@ -87,23 +87,16 @@ def pose_line_factor(pose_key: int, landmark_key: int, measured, covariance, bas
     ``anchors``: the landmark's first sighting, which also holds its anchor along the wall.
     """
     rho, alpha = float(measured[0]), float(measured[1])
-    pose = np.asarray(base2map, float)
-    laser = gtsam.Pose2(*map(float, pose)).compose(gtsam.Pose2(*map(float, base2laser)))
+    base, b2l = _pose2(base2map), _pose2(base2laser)
     cov = np.asarray(covariance, float) + np.diag([floor_sigma_rho_m ** 2, floor_sigma_alpha_rad ** 2])
     cov = 0.5 * (cov + cov.T)
-    predicted_alpha = landmark.theta() + math.pi / 2 - laser.theta()
+    predicted_alpha = landmark.theta() + math.pi / 2 - base.compose(b2l).theta()
     if abs(math.remainder(predicted_alpha - alpha, 2 * math.pi)) > math.pi / 2:
         # The landmark's normal is the measured line's, flipped: the same line as (-ρ, α + π)
         rho, alpha = -rho, alpha + math.pi
         cov = cov * np.array([[1.0, -1.0], [-1.0, 1.0]])
-    # The wall's foot point from the laser, x along the wall and y its normal, as the landmark
-    wall = gtsam.Pose2(rho * math.cos(alpha), rho * math.sin(alpha), alpha - math.pi / 2)
-    z = gtsam.Pose2(*map(float, base2laser)).compose(wall)
-    factor = gtsam.BetweenFactorPose2(pose_key, landmark_key, z, gtsam.noiseModel.Unit.Create(3))
-    values = gtsam.Values()
-    values.insert(pose_key, gtsam.Pose2(*map(float, pose)))
-    values.insert(landmark_key, landmark)
-    along = float(factor.unwhitenedError(values)[0])
+    z = b2l.compose(_wall(rho, alpha))
+    along = float(z.localCoordinates(base.between(landmark))[0])      # E_x: the factor's error at the estimates
     # (e_ρ, e_α) = A E to first order, E the between error; the along-wall part carries no information
     a = np.array([[0.0, 1.0, -0.5 * along], [0.0, 0.0, 1.0]])
     along_sigma = ANCHOR_SIGMA_M if anchors else ALONG_WALL_SIGMA_M
@@ -117,9 +110,16 @@ def pose_line_factor(pose_key: int, landmark_key: int, measured, covariance, bas
 def landmark_pose(base2map, base2laser, measured) -> gtsam.Pose2:
     """A landmark's initial value from one sighting: the wall's foot point from the laser, map frame,
     x along the wall, y its normal ``α`` (measured (ρ, α) laser frame)."""
-    laser = gtsam.Pose2(*map(float, base2map)).compose(gtsam.Pose2(*map(float, base2laser)))
-    rho, alpha = float(measured[0]), float(measured[1])
-    return laser.compose(gtsam.Pose2(rho * math.cos(alpha), rho * math.sin(alpha), alpha - math.pi / 2))
+    return _pose2(base2map).compose(_pose2(base2laser)).compose(_wall(float(measured[0]), float(measured[1])))
+
+
+def _wall(rho: float, alpha: float) -> gtsam.Pose2:
+    """The line (ρ, α) as a Pose2 of its frame: at its foot point from the origin, x along it, y its normal."""
+    return gtsam.Pose2(rho * math.cos(alpha), rho * math.sin(alpha), alpha - math.pi / 2)
+
+
+def _pose2(xyt) -> gtsam.Pose2:
+    return gtsam.Pose2(*(float(v) for v in xyt))
 
 
 def landmark_line(landmark: gtsam.Pose2, jacobian: bool = False):
