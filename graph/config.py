@@ -330,6 +330,10 @@ class SessionConfig(_Strict):
     base2laser: Pose2DConfig = Field(default_factory=Pose2DConfig, description="laser pose in the base frame")
     odometry_noise: OdometryNoise = Field(default_factory=OdometryNoise)
     wheels: WheelConfig = Field(default_factory=WheelConfig)
+    background: bool = Field(
+        True, description="run loop verification, line extraction and refinement matches in a child process while "
+                          "the session thread goes on (graph.offload); off: all in the session thread. The map is "
+                          "the same either way")
     odometry_calibration: bool = Field(
         True, description="learn and remove systematic odometry error (scale, turn scale, drift) from scan matching")
     fusion: FusionMode = FusionMode.ci

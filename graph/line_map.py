@@ -18,7 +18,7 @@ import numpy as np
 
 from frontends.line_association import (AssociationParams, LineLandmark, LineMap, line_difference,
                                         segment_distance)
-from frontends.lines import ExtractionParams, extract_segments, normalise_line, transform_segment
+from frontends.lines import ExtractionParams, LineSegment, extract_segments, normalise_line, transform_segment
 from frontends.pose2d import compose
 from graph.snapshot import Snapshot
 
@@ -41,6 +41,21 @@ class LineMapParams:
 ASSOCIATION_POSE_COV = np.diag([POSE_SIGMA_XY_M ** 2, POSE_SIGMA_XY_M ** 2, POSE_SIGMA_THETA_RAD ** 2])
 
 
+def scan_segments(points_laser: np.ndarray, angle_increment: float, min_length_m: float = 0.0,
+                  params: ExtractionParams = ExtractionParams()) -> list[LineSegment]:
+    """Line segments of one keyframe's beam-ordered returns (m, 2), laser frame, m; those shorter
+    than ``min_length_m`` dropped."""
+    pts = np.asarray(points_laser, float).reshape(-1, 2)
+    ranges = np.hypot(pts[:, 0], pts[:, 1])
+    return [seg for seg in extract_segments(pts, ranges, angle_increment, params) if seg.length_m >= min_length_m]
+
+
+def associate_segments(line_map: LineMap, segments: list[LineSegment], laser2map) -> dict[int, int]:
+    """{segment index: landmark id} of one keyframe's segments (laser frame), seen from laser2map (3,)."""
+    # Laser frame -> map frame for association: the segment is given in the laser frame, a2b = laser2map
+    return line_map.observe([transform_segment(seg, laser2map) for seg in segments], ASSOCIATION_POSE_COV, laser2map)
+
+
 def observe_keyframe(line_map: LineMap, points_laser: np.ndarray, angle_increment: float, laser2map,
                      params: ExtractionParams = ExtractionParams(), min_length_m: float = 0.0):
     """Segments of one keyframe's returns and their landmark ids.
@@ -48,12 +63,8 @@ def observe_keyframe(line_map: LineMap, points_laser: np.ndarray, angle_incremen
     points_laser (m, 2) beam-ordered returns, laser frame, m; laser2map (3,).
     Returns (segments in the laser frame, {segment index: landmark id}).
     """
-    pts = np.asarray(points_laser, float).reshape(-1, 2)
-    ranges = np.hypot(pts[:, 0], pts[:, 1])
-    segments = [seg for seg in extract_segments(pts, ranges, angle_increment, params) if seg.length_m >= min_length_m]
-    # Laser frame -> map frame for association: the segment is given in the laser frame, a2b = laser2map
-    ids = line_map.observe([transform_segment(seg, laser2map) for seg in segments], ASSOCIATION_POSE_COV, laser2map)
-    return segments, ids
+    segments = scan_segments(points_laser, angle_increment, min_length_m, params)
+    return segments, associate_segments(line_map, segments, laser2map)
 
 
 def line_map_from_snapshot(snapshot: Snapshot, params: ExtractionParams = ExtractionParams(),
@@ -227,5 +238,5 @@ def _length_m(lm: LineLandmark) -> float:
     return float(np.hypot(*(lm.endpoints[1] - lm.endpoints[0])))
 
 
-__all__ = ["ASSOCIATION_POSE_COV", "observe_keyframe", "LineMapParams", "merge_duplicates", "POSE_SIGMA_THETA_RAD", "POSE_SIGMA_XY_M", "beam_increment",
+__all__ = ["ASSOCIATION_POSE_COV", "associate_segments", "observe_keyframe", "scan_segments", "LineMapParams", "merge_duplicates", "POSE_SIGMA_THETA_RAD", "POSE_SIGMA_XY_M", "beam_increment",
            "landmark_endpoints", "line_map_from_snapshot", "to_geojson"]

@@ -20,6 +20,7 @@ gates (``loop_closure.corridor_loops``; off, corridor matches are refused).
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -61,6 +62,166 @@ class LoopCounters:
     retracted: int = 0        # accepted, then out of the graph: the rest of the graph contradicts them
 
 
+@dataclass(frozen=True)
+class VerifyJob:
+    """One candidate's verification, self-contained and picklable (``LoopVerifier.run`` in any process)."""
+
+    j: int                        # old keyframe
+    k: int                        # new keyframe
+    guess: np.ndarray             # (3,) k in j's frame, by the estimate
+    window_m: float               # search half-widths: 3 relative sigmas
+    window_rad: float
+    key: tuple[int, int, int, int]   # (j, half, lo, hi): names the local map, keyframes [lo, hi), for caching it
+    anchor2scans: np.ndarray      # (m, 3) the local map's keyframes in j's frame, by the sequential chain
+    scans: tuple[OrientedScan, ...]
+    source: np.ndarray            # (n, 2) k's points, base frame
+    last_wide_search: int         # keyframe of the last wide search (they are rate-limited)
+
+
+@dataclass(frozen=True)
+class VerifyOutcome:
+    match: LoopMatch | None
+    reason: str                   # why there is no match
+    counts: dict[str, int]        # LoopCounters increments
+    wide_search: bool = False     # a wide (> 1.5 m) search ran
+    map_made: bool = True         # False: the local map has too few points yet
+
+
+class LoopVerifier:
+    """The scan matching of loop verification: correlative search, ICP, quality gates.
+
+    Holds nothing but a cache of local maps (each a pure function of its job's keyframes), so
+    it gives the same outcome for the same job in any process (graph.loop_worker).
+    """
+
+    MAX_CACHED_MAPS = 256
+
+    def __init__(self, cfg: LoopClosure, icp: IcpParams, covariance_inflation: float):
+        self.cfg = cfg
+        self.icp = icp
+        self.inflation = covariance_inflation
+        self._local_maps: OrderedDict[tuple, tuple] = OrderedDict()   # key -> (reference, grids, conditioning)
+        self.reason = ""
+
+    def run(self, job: VerifyJob) -> VerifyOutcome:
+        """Match keyframe k's points against j's local map; no match when it is not convincing."""
+        counts: dict[str, int] = {}
+        wide_search = False
+
+        def outcome(match: LoopMatch | None = None, counted: str | None = None, map_made: bool = True):
+            if counted:
+                counts[counted] = counts.get(counted, 0) + 1
+            return VerifyOutcome(match, "" if match else self.reason, counts, wide_search, map_made)
+
+        cfg = self.cfg
+        guess, win_xy, win_th, source = job.guess, job.window_m, job.window_rad, job.source
+        entry = self._local_map(job)
+        if entry is None:
+            self.reason = "local map too small"
+            return outcome(map_made=False)
+        reference, _, conditioning = entry
+        wide = win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad
+        # A wide search in a map that does not pin down both axes (a bare corridor) slides along it,
+        # and across it to any parallel corridor in the window: it may only say k's heading
+        corridor_search = wide and conditioning < cfg.min_conditioning
+        if corridor_search:
+            counts["ill_conditioned"] = 1
+            if not (cfg.corridor_searches and cfg.corridor_loops):
+                self.reason = f"map conditioning {conditioning:.3f}"
+                return outcome()
+        res = None
+        if win_xy <= cfg.icp_first_m and win_th <= cfg.icp_first_rad and not corridor_search:
+            # Moderate uncertainty: ICP from the estimate first; the correlative search only if it fails
+            res = self._refine(source, reference, guess, wide)
+            if res is not None and wide:
+                moved = res.pose - guess
+                if np.hypot(moved[0], moved[1]) > 0.5 * win_xy or abs(wrap_angle(moved[2])) > 0.5 * win_th:
+                    res = None
+        if res is None and wide:
+            far = win_xy > 1.5
+            if far and job.k - job.last_wide_search < cfg.wide_search_every:
+                self.reason = "rate-limited"
+                return outcome()
+            wide_search = far
+            # a far search works on a 0.1 m lattice (ICP refines it): a quarter of the cells
+            grid, coarse = self._grids(job.key, 0.1 if far else 0.05, 4)
+            corr = search(source, grid, guess, win_xy, win_th, coarse_factor=4,
+                          step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse,
+                          heading_only=corridor_search)
+            if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
+                self.reason = f"correlative score {corr.score:.2f} runner-up {corr.runner_up:.2f}"
+                return outcome(counted="rejected")
+            res = self._refine(source, reference, corr.pose, wide)
+        elif res is None and not wide:
+            res = self._refine(source, reference, guess, wide)
+        if res is None:
+            return outcome(counted="rejected")
+        counts["verified"] = 1
+        j, k = job.j, job.k
+        if corridor_search:
+            # Across the corridor a parallel one aliases as well as the right one (it is not in j's
+            # local map to compete: a narrow ring closed the wrong way, 2 m ATE), so only the heading
+            # is kept
+            measurement, information = heading_only(res.pose, res.information, guess)
+            return outcome(LoopMatch(j, k, measurement, inverse_psd(information) * self.inflation, guess, res,
+                                     corridor=True), counted="corridor")
+        if self._is_corridor(res, wide):
+            measurement, information = without_along_track(res.pose, res.information, guess)
+            return outcome(LoopMatch(j, k, measurement, inverse_psd(information) * self.inflation, guess, res,
+                                     corridor=True), counted="corridor")
+        return outcome(LoopMatch(j, k, res.pose, res.covariance * self.inflation, guess, res))
+
+    def _is_corridor(self, res: IcpResult, wide: bool) -> bool:
+        """The match leaves a direction of travel free: degenerate, or too ill-conditioned for a wide search."""
+        return res.degenerate or (wide and _conditioning(res.information[:2, :2]) < self.cfg.min_conditioning)
+
+    def _refine(self, source, reference, start, wide: bool) -> IcpResult | None:
+        """ICP (with seed 003's recovery) from ``start``; None unless the match passes the quality gates.
+
+        A corridor match passes only if corridor loops are on (see :func:`without_along_track`)."""
+        cfg = self.cfg
+        try:
+            res = match(source, reference, start, self.icp)
+            res = recover_from_local_minimum(source, reference, res, self.icp,
+                                             quality_threshold_m2=cfg.max_rmse_m ** 2,
+                                             offset_m=0.25, offset_rad=0.1)
+        except DegenerateMatch as exc:
+            self.reason = f"icp: {exc}"
+            return None
+        cond = _conditioning(res.information[:2, :2])
+        if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m
+                or (self._is_corridor(res, wide) and not cfg.corridor_loops)):
+            self.reason = f"icp inliers {res.inlier_ratio:.2f} rmse {res.rmse_m:.3f} cond {cond:.3f}"
+            return None
+        return res
+
+    def _grids(self, key: tuple, resolution_m: float, coarse_factor: int):
+        """Likelihood grid of a local map and its max-pooled coarse version (both cached)."""
+        reference, grids, conditioning = self._local_maps[key]
+        if resolution_m not in grids:
+            # cells beyond the map score 0 either way, so a small margin suffices
+            grids[resolution_m] = build_likelihood_grid(reference.points, resolution_m=resolution_m,
+                                                        sigma_m=resolution_m, margin_m=1.0)
+        if (resolution_m, coarse_factor) not in grids:
+            grids[(resolution_m, coarse_factor)] = coarse_grid(grids[resolution_m], coarse_factor)
+        return grids[resolution_m], grids[(resolution_m, coarse_factor)]
+
+    def _local_map(self, job: VerifyJob):
+        """(reference cloud, grids, conditioning) of the job's local map, in j's frame; None if too small."""
+        entry = self._local_maps.get(job.key)
+        if entry is not None:
+            self._local_maps.move_to_end(job.key)
+            return entry
+        reference = assemble_reference(job.anchor2scans, list(job.scans), 0.025)
+        if reference.size < 3 * self.icp.min_inliers:
+            return None
+        n = reference.normals[reference.planar]
+        entry = self._local_maps[job.key] = (reference, {}, _conditioning(n.T @ n))
+        if len(self._local_maps) > self.MAX_CACHED_MAPS:
+            self._local_maps.popitem(last=False)
+        return entry
+
+
 class LoopCloser:
     """Finds, verifies and gates loop closures for a growing keyframe set."""
 
@@ -72,7 +233,8 @@ class LoopCloser:
         self._pending: list[LoopMatch] = []
         self._last: LoopMatch | None = None        # the last loop accepted (paces the search)
         self._anchor: LoopMatch | None = None      # the last one that pins both axes (bounds the drift)
-        self._local_maps: dict[tuple, tuple] = {}   # (j, half) -> (reference, grids or None, conditioning)
+        self.verifier = LoopVerifier(cfg, icp, covariance_inflation)   # for ``verify`` in this thread
+        self._extents: dict[tuple[int, int], tuple[int, int]] = {}   # (j, half) -> keyframes [lo, hi) of its map
         self._last_wide_search = -10**9
         self._last_failure = -10**9
         self.last_reason = ""                     # why the last verification failed (diagnostics)
@@ -115,18 +277,17 @@ class LoopCloser:
 
     def verify(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
                scans: list[OrientedScan], source: np.ndarray) -> LoopMatch | None:
-        """Verify the candidate (see ``_verify``), remembering failures to pace the next attempts."""
-        found = self._verify(j, k, poses, chain, drift_var, scans, source)
-        if found is None:
-            self._last_failure = k
-        return found
+        """Verify the candidate in this thread: ``prepare``, then ``LoopVerifier.run``, then ``finish``."""
+        job = self.prepare(j, k, poses, chain, drift_var, scans, source)
+        return None if job is None else self.finish(job, self.verifier.run(job))
 
-    def _verify(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
-                scans: list[OrientedScan], source: np.ndarray) -> LoopMatch | None:
-        """Match keyframe k's points against j's local map; None when the match is not convincing.
+    def prepare(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
+                scans: list[OrientedScan], source: np.ndarray) -> VerifyJob | None:
+        """Candidate j for keyframe k as a self-contained job (``LoopVerifier.run``); None without a local map.
 
-        poses (n, 3) global estimates (for the guess); chain (n, 3) poses composed
-        from sequential edges only (for placing j's neighbours consistently).
+        poses (n, 3) global estimates (for the guess and the search window); chain (n, 3) poses
+        composed from sequential edges only (for placing j's neighbours consistently); source
+        (m, 2) k's points, base frame.
         """
         cfg = self.cfg
         guess = between(poses[j], poses[k])
@@ -137,116 +298,30 @@ class LoopCloser:
         # far searches need a bigger map to be discriminative (a corridor is seen far ahead)
         half = cfg.wide_local_map_keyframes if win_xy > 1.5 else cfg.local_map_keyframes
         key = (j, half)
-        ref_pts = self._local_points(key, k, chain, scans)
-        if ref_pts is None:
-            return None
-        reference, _, conditioning = self._local_maps[key]
-        wide = win_xy > cfg.icp_basin_m or win_th > cfg.icp_basin_rad
-        # A wide search in a map that does not pin down both axes (a bare corridor) slides along it,
-        # and across it to any parallel corridor in the window: it may only say k's heading
-        corridor_search = wide and conditioning < cfg.min_conditioning
-        if corridor_search:
-            self.counters.ill_conditioned += 1
-            if not (cfg.corridor_searches and cfg.corridor_loops):
-                self.last_reason = f"map conditioning {conditioning:.3f}"
-                return None
-        res = None
-        if win_xy <= cfg.icp_first_m and win_th <= cfg.icp_first_rad and not corridor_search:
-            # Moderate uncertainty: ICP from the estimate first; the correlative search only if it fails
-            res = self._refine(source, reference, guess, wide)
-            if res is not None and wide:
-                moved = res.pose - guess
-                if np.hypot(moved[0], moved[1]) > 0.5 * win_xy or abs(wrap_angle(moved[2])) > 0.5 * win_th:
-                    res = None
-        if res is None and wide:
-            if win_xy > 1.5 and k - self._last_wide_search < cfg.wide_search_every:
-                self.last_reason = "rate-limited"
-                return None
-            if win_xy > 1.5:
-                self._last_wide_search = k
-            far = win_xy > 1.5
-            # a far search works on a 0.1 m lattice (ICP refines it): a quarter of the cells
-            grid, coarse = self._grids(key, ref_pts, 0.1 if far else 0.05, 4)
-            corr = search(source, grid, guess, win_xy, win_th, coarse_factor=4,
-                          step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse,
-                          heading_only=corridor_search)
-            if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
-                self.last_reason = f"correlative score {corr.score:.2f} runner-up {corr.runner_up:.2f}"
-                self.counters.rejected += 1
-                return None
-            res = self._refine(source, reference, corr.pose, wide)
-        elif res is None and not wide:
-            res = self._refine(source, reference, guess, wide)
-        if res is None:
-            self.counters.rejected += 1
-            return None
-        self.counters.verified += 1
-        if corridor_search:
-            # Across the corridor a parallel one aliases as well as the right one (it is not in j's
-            # local map to compete: a narrow ring closed the wrong way, 2 m ATE), so only the heading
-            # is kept
-            self.counters.corridor += 1
-            measurement, information = heading_only(res.pose, res.information, guess)
-            return LoopMatch(j, k, measurement, inverse_psd(information) * self.inflation, guess, res, corridor=True)
-        if self._is_corridor(res, wide):
-            self.counters.corridor += 1
-            measurement, information = without_along_track(res.pose, res.information, guess)
-            return LoopMatch(j, k, measurement, inverse_psd(information) * self.inflation, guess, res, corridor=True)
-        return LoopMatch(j, k, res.pose, res.covariance * self.inflation, guess, res)
-
-    def _is_corridor(self, res: IcpResult, wide: bool) -> bool:
-        """The match leaves a direction of travel free: degenerate, or too ill-conditioned for a wide search."""
-        return res.degenerate or (wide and _conditioning(res.information[:2, :2]) < self.cfg.min_conditioning)
-
-    def _refine(self, source, reference, start, wide: bool) -> IcpResult | None:
-        """ICP (with seed 003's recovery) from ``start``; None unless the match passes the quality gates.
-
-        A corridor match passes only if corridor loops are on (see :func:`without_along_track`)."""
-        cfg = self.cfg
-        try:
-            res = match(source, reference, start, self.icp)
-            res = recover_from_local_minimum(source, reference, res, self.icp,
-                                             quality_threshold_m2=cfg.max_rmse_m ** 2,
-                                             offset_m=0.25, offset_rad=0.1)
-        except DegenerateMatch as exc:
-            self.last_reason = f"icp: {exc}"
-            return None
-        cond = _conditioning(res.information[:2, :2])
-        if (res.inlier_ratio < cfg.min_inlier_ratio or res.rmse_m > cfg.max_rmse_m
-                or (self._is_corridor(res, wide) and not cfg.corridor_loops)):
-            self.last_reason = f"icp inliers {res.inlier_ratio:.2f} rmse {res.rmse_m:.3f} cond {cond:.3f}"
-            return None
-        return res
-
-    def _grids(self, key: tuple, ref_pts: np.ndarray, resolution_m: float, coarse_factor: int):
-        """Likelihood grid of a local map and its max-pooled coarse version (both cached)."""
-        reference, grids, conditioning = self._local_maps[key]
-        grids = dict(grids or {})
-        if resolution_m not in grids:
-            # cells beyond the map score 0 either way, so a small margin suffices
-            grids[resolution_m] = build_likelihood_grid(ref_pts, resolution_m=resolution_m,
-                                                        sigma_m=resolution_m, margin_m=1.0)
-        if (resolution_m, coarse_factor) not in grids:
-            grids[(resolution_m, coarse_factor)] = coarse_grid(grids[resolution_m], coarse_factor)
-        self._local_maps[key] = (reference, grids, conditioning)
-        return grids[resolution_m], grids[(resolution_m, coarse_factor)]
-
-    def _local_points(self, key: tuple, k: int, chain: np.ndarray, scans: list[OrientedScan]):
-        """Points of keyframe j's neighbours (j ± half) in j's frame, cached with their kd-tree."""
-        j, half = key
-        lo = max(0, j - half)
-        hi = min(len(scans), j + half + 1, k - 1)
+        # A local map keeps the keyframes it was first made of: the same map whichever process
+        # makes it, and however often its cache there is emptied
+        lo, hi = self._extents.get(key, (max(0, j - half), min(len(scans), j + half + 1, k - 1)))
         if hi <= lo:
+            self._last_failure = k
+            self.last_reason = "no local map"
             return None
-        if key in self._local_maps:
-            return self._local_maps[key][0].points
-        rel = np.array([between(chain[j], chain[i]) for i in range(lo, hi)])
-        reference = assemble_reference(rel, scans[lo:hi], 0.025)
-        if reference.size < 3 * self.icp.min_inliers:
-            return None
-        n = reference.normals[reference.planar]
-        self._local_maps[key] = (reference, None, _conditioning(n.T @ n))
-        return reference.points
+        self._extents[key] = (lo, hi)
+        anchor2scans = between(chain[j], chain[lo:hi])
+        return VerifyJob(j, k, guess, win_xy, win_th, (j, half, lo, hi), anchor2scans, tuple(scans[lo:hi]),
+                         np.asarray(source, float), self._last_wide_search)
+
+    def finish(self, job: VerifyJob, outcome: VerifyOutcome) -> LoopMatch | None:
+        """Book a job's outcome -- counters, the pacing of later searches -- and return its match or None."""
+        for name, n in outcome.counts.items():
+            setattr(self.counters, name, getattr(self.counters, name) + n)
+        if outcome.wide_search:
+            self._last_wide_search = job.k
+        if not outcome.map_made:
+            self._extents.pop(job.key[:2], None)    # too few points yet: made afresh next time
+        if outcome.match is None:
+            self._last_failure = job.k
+            self.last_reason = outcome.reason
+        return outcome.match
 
     def gate(self, m: LoopMatch, poses: np.ndarray, drift_var: np.ndarray) -> list[LoopMatch]:
         """The loops to add now: ``m`` if it agrees with the estimate, or a confirmed pending pair."""

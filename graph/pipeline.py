@@ -9,6 +9,7 @@ from __future__ import annotations
 import bisect
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,15 +26,20 @@ from frontends.submap import OrientedScan, assemble_reference, orient_scan
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.line_factors import landmark_pose
-from graph.line_map import observe_keyframe
+from graph.line_map import associate_segments
 from graph.local_matching import SubmapMatcher, icp_params, inverse_psd
-from graph.loops import LoopCloser
+from graph.loops import LoopCloser, VerifyJob
 from graph.measurement_input import MeasurementInput
+from graph.offload import Offload
 from graph.refinement import refinement_constraints
 from graph.snapshot import Snapshot
 from graph.spot_map import SpotAssociator, SpotRecord
 
 log = logging.getLogger(__name__)
+
+# A keyframe's line segments are observed this many keyframes after it, so that their extraction
+# (graph.offload) overlaps the keyframes in between
+LINE_LAG_KEYFRAMES = 2
 
 
 @dataclass
@@ -55,6 +61,16 @@ class _Counters:
     timings_s: dict = field(default_factory=lambda: {"scan_matching": 0.0, "fusion": 0.0, "optimisation": 0.0})
 
 
+@dataclass(frozen=True)
+class _Search:
+    """A loop search handed over, until its outcome lands."""
+
+    job: VerifyJob
+    ticket: int                   # its job's in graph.offload
+    poses: np.ndarray             # the estimate it was proposed from: the gate judges against it
+    drift: np.ndarray
+
+
 class SlamPipeline:
     """One session's SLAM: odometry and scans in, an optimised trajectory out."""
 
@@ -66,6 +82,9 @@ class SlamPipeline:
         sm = c.scan_matching
         self._icp = icp_params(sm)
         self._loops = LoopCloser(c.loop_closure, self._icp, sm.covariance_inflation)
+        self._offload = Offload(self._loops.verifier, c.background)
+        self._searches: deque[_Search] = deque()   # the loop search not landed yet
+        self._line_wait: deque[tuple] = deque()  # (ticket, node, base2map) of the keyframes' segments
         self._path_m: list[float] = []          # distance travelled to each keyframe
         self._chain: list[np.ndarray] = []      # keyframe poses composed from sequential edges only
         self._drift_var: list[np.ndarray] = []  # chain variance (m^2, rad^2) to each keyframe
@@ -176,7 +195,7 @@ class SlamPipeline:
 
         if not self._keyframes:
             node = self._graph.add_first(odom)
-            self._observe_lines(node, np.asarray(odom, float), points_laser, scan.angle_increment)
+            self._submit_lines(node, np.asarray(odom, float), points_laser, scan.angle_increment)
             self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser)
             self._path_m.append(0.0)
             self._chain.append(np.asarray(odom, float))
@@ -199,7 +218,8 @@ class SlamPipeline:
             kf_pose = self._graph.pose(last.node)
             node = self._graph.add_next(compose(kf_pose, delta))
             self._graph.add_between(last.node, node, delta, inverse_psd(start_to_end_frame(delta, cov)), kind)
-            self._observe_lines(node, compose(kf_pose, delta), points_laser, scan.angle_increment)
+            self._submit_lines(node, compose(kf_pose, delta), points_laser, scan.angle_increment)
+            self._land_lines(node - LINE_LAG_KEYFRAMES)
             t0 = time.perf_counter()
             self._graph.update()
             self.counters.timings_s["optimisation"] += time.perf_counter() - t0
@@ -242,20 +262,35 @@ class SlamPipeline:
         return fused.mean, fused.covariance, "fused", result
 
     def _close_loops(self, k: int, points_base: np.ndarray) -> None:
-        """Look for, verify and add loop closures ending at the new keyframe k."""
+        """Land the previous keyframe's loop search, then propose keyframe k's and hand its verification over.
+
+        The verification runs in the background (graph.offload) while the rest of this keyframe
+        and the next one's scan match and update are done; it lands before the next search is
+        proposed, so every decision of the search is the one it would take with the loop added
+        at once. Only the factors arrive a keyframe later.
+        """
+        while self._searches:
+            self._land_search(self._searches.popleft())
         t0 = time.perf_counter()
         poses = self._graph.poses()
         path = np.asarray(self._path_m)
         drift = np.asarray(self._drift_var)
         j = self._loops.propose(k, poses, path, drift)
-        found = None
         if j is not None:
-            found = self._loops.verify(j, k, poses, np.asarray(self._chain), drift,
-                                       [kf.scan for kf in self._keyframes], points_base)
-        self.counters.timings_s["loop_search"] = self.counters.timings_s.get("loop_search", 0.0) + time.perf_counter() - t0
+            job = self._loops.prepare(j, k, poses, np.asarray(self._chain), drift,
+                                      [kf.scan for kf in self._keyframes], points_base)
+            if job is not None:
+                self._searches.append(_Search(job, self._offload.submit("verify", job), poses, drift))
+        self._add_time("loop_search", t0)
+
+    def _land_search(self, search: _Search) -> None:
+        """Book a search's outcome; gate its match against the estimate it was made from and add what passes."""
+        t0 = time.perf_counter()
+        found = self._loops.finish(search.job, self._offload.collect(search.ticket))
+        self._add_time("loop_search", t0)
         if found is None:
             return
-        loops = self._loops.gate(found, poses, drift)
+        loops = self._loops.gate(found, search.poses, search.drift)
         if not loops:
             return
         t0 = time.perf_counter()
@@ -271,7 +306,11 @@ class SlamPipeline:
         else:
             self._graph.update(extra_iterations=2)
         self._retract_contradicted_loops()
-        self.counters.timings_s["optimisation"] += time.perf_counter() - t0
+        self._add_time("optimisation", t0)
+
+    def _add_time(self, what: str, t0: float) -> None:
+        timings = self.counters.timings_s
+        timings[what] = timings.get(what, 0.0) + time.perf_counter() - t0
 
     def _retract_contradicted_loops(self, paced: bool = True) -> None:
         """A loop newly outside the gate at the optimum is a conflict: let GNC say which loops are wrong.
@@ -289,19 +328,36 @@ class SlamPipeline:
         self._loops.retracted(removed, reinstated)
         self._examined_conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > lc.gate_chi2}
 
-    def _observe_lines(self, node: int, base2map: np.ndarray, points_laser: np.ndarray,
-                       angle_increment: float) -> None:
-        """Walls seen by a new keyframe: landmarks L(k) on first sight, a pose–line factor per sighting.
+    def _submit_lines(self, node: int, base2map: np.ndarray, points_laser: np.ndarray,
+                      angle_increment: float) -> None:
+        """Hand over the segment extraction of a new keyframe's returns (laser frame); observed
+        LINE_LAG_KEYFRAMES keyframes later."""
+        lc = self.config.lines
+        if lc.enabled:
+            ticket = self._offload.submit("segments", (points_laser, angle_increment, lc.min_length_m))
+            self._line_wait.append((ticket, node, np.asarray(base2map, float)))
 
-        Segments are associated in the map frame through the keyframe's current estimate
+    def _land_lines(self, upto_node: int | None = None) -> None:
+        """Observe the segments of the keyframes up to ``upto_node`` (all when None), in keyframe order."""
+        while self._line_wait and (upto_node is None or self._line_wait[0][1] <= upto_node):
+            t0 = time.perf_counter()
+            ticket, node, base2map = self._line_wait.popleft()
+            segments = self._offload.collect(ticket)
+            self._add_time("lines", t0)
+            self._observe_lines(node, base2map, segments)
+
+    def _observe_lines(self, node: int, base2map: np.ndarray, segments: list) -> None:
+        """Walls seen by a keyframe (estimated at base2map when it was made): landmarks L(k) on first
+        sight, a pose–line factor per sighting.
+
+        Segments (laser frame) are associated in the map frame through that estimate
         (frontends.line_association); the factors measure them in the laser frame.
         """
         lc = self.config.lines
         if not lc.enabled:
             return
         t0 = time.perf_counter()
-        segments, ids = observe_keyframe(self._line_map, points_laser, angle_increment,
-                                         compose(base2map, self._base2laser), min_length_m=lc.min_length_m)
+        ids = associate_segments(self._line_map, segments, compose(base2map, self._base2laser))
         seen = set()
         for j, k in ids.items():
             track = self._line_tracks.setdefault(k, [])
@@ -337,8 +393,11 @@ class SlamPipeline:
                                              anchors=n == 0)
 
     def settle(self) -> None:
-        """The session is idle: settle loop conflicts left waiting; refine the map if the config asks
-        (graph.refinement), keyframes not yet refined."""
+        """The session is idle: observe the lines and land the loop still in flight, settle loop conflicts
+        left waiting; refine the map if the config asks (graph.refinement), keyframes not yet refined."""
+        self._land_lines()
+        while self._searches:
+            self._land_search(self._searches.popleft())
         t0 = time.perf_counter()
         self._retract_contradicted_loops(paced=False)
         self.counters.timings_s["optimisation"] += time.perf_counter() - t0
@@ -346,10 +405,13 @@ class SlamPipeline:
         if not cfg.enabled or len(self._keyframes) <= self._refined:
             return
         t0 = time.perf_counter()
-        constraints = refinement_constraints(
-            self._graph.poses(), [kf.scan for kf in self._keyframes],
-            [k for k in range(self._refined, len(self._keyframes)) if k % cfg.every_keyframes == 0],
-            self._icp, cfg, self.config.scan_matching.covariance_inflation)
+        keyframes = [k for k in range(self._refined, len(self._keyframes)) if k % cfg.every_keyframes == 0]
+        args = (self._graph.poses(), [kf.scan for kf in self._keyframes])
+        rest = (self._icp, cfg, self.config.scan_matching.covariance_inflation)
+        # every other keyframe's matches in the child, the rest here meanwhile; one constraint per keyframe
+        ticket = self._offload.submit("refine", (*args, keyframes[1::2], *rest))
+        constraints = refinement_constraints(*args, keyframes[0::2], *rest) + self._offload.collect(ticket)
+        constraints.sort(key=lambda c: c.k)
         self._refined = len(self._keyframes)
         for c in constraints:
             self._graph.add_between(c.j, c.k, c.measurement, inverse_psd(start_to_end_frame(c.measurement, c.covariance)),
@@ -358,8 +420,11 @@ class SlamPipeline:
             self._graph.reoptimise_batch()
         self._refinement_constraints += len(constraints)
         self._refinement_corridor += sum(c.corridor for c in constraints)
-        timings = self.counters.timings_s
-        timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t0
+        self._add_time("refinement", t0)
+
+    def close(self) -> None:
+        """Stop the child process of frontend jobs, if any (the session can go on without it)."""
+        self._offload.close()
 
     def line_landmarks(self) -> dict[int, np.ndarray]:
         """{k: (ρ m, α rad)} optimised line landmarks, map frame (empty unless lines are enabled)."""
@@ -418,6 +483,7 @@ class SlamPipeline:
             "refinement": {"keyframes_refined": self._refined, "constraints": self._refinement_constraints,
                            "corridor": self._refinement_corridor},
             "odometry_calibration": self._calibration.summary(),
+            "background": {"child_process": self._offload.in_child, "jobs": self._offload.submitted},
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
         }
 

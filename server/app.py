@@ -1,6 +1,7 @@
 """The FastAPI app factory. Nothing heavy happens at import; the store and workers start in lifespan."""
 from __future__ import annotations
 
+import threading
 from contextlib import asynccontextmanager
 
 import anyio
@@ -50,6 +51,9 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     async def lifespan(app: FastAPI):
         if pipeline_factory is default_pipeline:
             import graph.pipeline  # noqa: F401  -- load GTSAM now, not inside the first session's first batch
+            from graph.offload import start_forkserver
+            # the sessions' child processes fork from it; started beside the service, not in a session's batch
+            threading.Thread(target=start_forkserver, name="cairn-forkserver", daemon=True).start()
         manager = SessionManager(SqliteStore(settings.store_path), pipeline_factory,
                                  max_sessions_per_key=settings.max_sessions_per_key,
                                  max_pending_batches=settings.max_pending_batches, metrics=app.state.metrics,

@@ -236,6 +236,14 @@ class SessionWorker:
             self._set_state("failed")
             return
         self._set_state("running")
+        try:
+            self._serve(pipeline)
+        finally:
+            close = getattr(pipeline, "close", None)    # its child process of frontend jobs, if any
+            if close is not None:
+                self._guard(close)
+
+    def _serve(self, pipeline) -> None:
         idle_since = time.monotonic()
         while True:
             action = self._next_action(idle_since)

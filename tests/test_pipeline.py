@@ -77,7 +77,7 @@ def run_with_a_wrong_first_loop(run, monkeypatch, retract_every: int):
     estimate, 0.4 m off sideways (within the gate of an estimate that certain: accepted at once).
 
     Returns the pipeline, unsettled, and that loop's (j, k)."""
-    verify, gate, wrong, anchors = graph.loops.LoopCloser._verify, graph.loops.LoopCloser.gate, [], []
+    finish, gate, wrong, anchors = graph.loops.LoopCloser.finish, graph.loops.LoopCloser.gate, [], []
 
     def anchoring(self, *args, **kwargs):
         accepted = gate(self, *args, **kwargs)
@@ -85,13 +85,13 @@ def run_with_a_wrong_first_loop(run, monkeypatch, retract_every: int):
         return accepted
 
     def faulty(self, *args, **kwargs):
-        found = verify(self, *args, **kwargs)
+        found = finish(self, *args, **kwargs)
         if found is not None and not wrong and anchors:
             wrong.append((found.j, found.k))
             found = replace(found, measurement=found.measurement + np.array([0.0, 0.4, 0.0]))
         return found
 
-    monkeypatch.setattr(graph.loops.LoopCloser, "_verify", faulty)
+    monkeypatch.setattr(graph.loops.LoopCloser, "finish", faulty)
     monkeypatch.setattr(graph.loops.LoopCloser, "gate", anchoring)
     pipeline = SlamPipeline(SessionConfig.model_validate({"loop_closure": {"retract_every": retract_every}}))
     feed_run(pipeline, run)
