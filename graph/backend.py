@@ -185,6 +185,11 @@ class PoseGraph:
         return {k: landmark_line(self._estimate.atPose2(L(k))) for k in self._landmarks
                 if self._estimate.exists(L(k))}
 
+    @property
+    def pending(self) -> bool:
+        """Factors or variables added since the last update."""
+        return bool(self._new_factors.size() or self._new_values.size())
+
     def update(self, extra_iterations: int = 0) -> None:
         """Hand iSAM2 the new factors and values only, then clear them."""
         t0 = time.perf_counter()
@@ -320,6 +325,8 @@ class PoseGraph:
         """(n, 3, 3) marginal covariances of every keyframe (tangent space), from the full graph."""
         if self._n == 0:
             return np.zeros((0, 3, 3))
+        if self.pending:
+            self.update()             # the factors' keys must all be in the estimate
         marginals = gtsam.Marginals(self._all_factors, self._estimate)
         return np.stack([np.asarray(marginals.marginalCovariance(X(i))) for i in range(self._n)])
 

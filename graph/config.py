@@ -57,7 +57,7 @@ class FusionMode(str, Enum):
 
     ci = "ci"              # Covariance Intersection of odometry and scan matching (seed 000)
     icp = "icp"            # scan matching only (odometry is the initial guess)
-    odometry = "odometry"  # odometry only; scans are mapped but not matched
+    odometry = "odometry"  # odometry only; scans are mapped but not matched (no loops, no line landmarks)
 
 
 class ScanMatching(_Strict):
@@ -156,9 +156,9 @@ class MapConfig(_Strict):
 
 
 class LineLandmarks(_Strict):
-    """Walls as (ρ, α) landmarks in the pose graph (graph.line_factors); off by default."""
+    """Walls as (ρ, α) landmarks in the pose graph (graph.line_factors)."""
 
-    enabled: bool = Field(False, description="extract segments per keyframe and add pose–line factors")
+    enabled: bool = Field(True, description="extract segments per keyframe and add pose–line factors")
     floor_sigma_rho_m: float = Field(
         0.04, gt=0, description="added in quadrature to a segment's ρ sigma: what range noise does not model "
                                 "(rough walls, furniture, the pose's error within the scan)")

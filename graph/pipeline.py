@@ -333,7 +333,7 @@ class SlamPipeline:
         """Hand over the segment extraction of a new keyframe's returns (laser frame); observed
         LINE_LAG_KEYFRAMES keyframes later."""
         lc = self.config.lines
-        if lc.enabled:
+        if lc.enabled and self.config.fusion is not FusionMode.odometry:
             ticket = self._offload.submit("segments", (points_laser, angle_increment, lc.min_length_m))
             self._line_wait.append((ticket, node, np.asarray(base2map, float)))
 
@@ -399,6 +399,8 @@ class SlamPipeline:
         while self._searches:
             self._land_search(self._searches.popleft())
         t0 = time.perf_counter()
+        if self._graph.pending:
+            self._graph.update()      # the last keyframes' walls
         self._retract_contradicted_loops(paced=False)
         self.counters.timings_s["optimisation"] += time.perf_counter() - t0
         cfg = self.config.refinement

@@ -66,7 +66,7 @@ def test_runner_table_and_json_on_simulated_runs(tmp_path):
         assert sum(split.values()) == pytest.approx(run["wall_s"], abs=0.01)
         assert run["scans_per_s"] == pytest.approx(run["scans"] / run["wall_s"], rel=0.01)
         assert {"accepted", "rejected"} <= run["loop_closures"].keys()
-        assert run["lines"] == {"landmarks": 0, "factors": 0}       # lines are off by default
+        assert run["lines"]["landmarks"] > 0 and run["lines"]["factors"] > 0   # lines are on by default
 
     (group,) = parsed["summary"]
     assert group["seeds"] == [1, 2] and group["ate_ratio"]["1"] == 1.0

@@ -130,6 +130,7 @@ def test_odometry_mode_reproduces_the_raw_odometry(run):
     np.testing.assert_allclose(poses[:, :2], align_to_first(run.odom_poses, poses)[:, :2], atol=1e-6)
     np.testing.assert_allclose(wrap_angle(poses[:, 2] - align_to_first(run.odom_poses, poses)[:, 2]), 0.0, atol=1e-6)
     assert pipeline.status()["loop_closures"]["accepted"] == 0
+    assert pipeline.status()["lines"]["factors"] == 0
     assert {e.kind for e in pipeline.snapshot().edges} == {"odometry"}
 
 
@@ -244,7 +245,7 @@ def test_empty_pipeline_snapshot():
 def test_a_long_loop_round_a_bare_ring_corridor_closes():
     # 198 m round an office floor's ring corridor: the odometry ends metres out, and a wide search
     # in a bare corridor could slide along it, so it closes the loop in heading only
-    run, pipeline, _ = settled_ring()             # the defaults
+    run, pipeline, _ = settled_ring(lines=True)   # the defaults
     loops = pipeline.status()["loop_closures"]
     assert loops["ill_conditioned"] > 0 and loops["accepted"] > 0 and loops["retracted"] == 0, loops
     odometry = aligned_ate_rmse(run.true_poses, run.odom_poses)

@@ -26,7 +26,8 @@ def test_settling_refines_the_map_when_asked(two_laps):
     run = two_laps
     results = {}
     for enabled in (False, True):
-        pipeline = SlamPipeline(SessionConfig(refinement={"enabled": enabled}))
+        # lines off: settling also lands the last keyframes' walls, which moves the map a little too
+        pipeline = SlamPipeline(SessionConfig(refinement={"enabled": enabled}, lines={"enabled": False}))
         feed_run(pipeline, run)
         before = rmse(pipeline, run)
         pipeline.settle()

@@ -45,17 +45,19 @@ def ring_laps(seed: int = 2, n_scans: int = 266) -> SimRun:
 
 @lru_cache(maxsize=None)
 def settled_ring(corridor_constraints: bool = True, corridor_searches: bool = True, seed: int = 2,
-                 n_scans: int = 266):
+                 n_scans: int = 266, lines: bool = False):
     """``ring_laps(seed)`` (its first ``n_scans``) through a pipeline, defaults but
-    ``refinement.corridor_constraints`` and ``loop_closure.corridor_searches``, then settled:
-    (run, pipeline, ATE before settling). Cached: the tests that share it only read it."""
+    ``refinement.corridor_constraints``, ``loop_closure.corridor_searches`` and ``lines.enabled`` (off:
+    the walls as landmarks would hold the corridors on their own), then settled: (run, pipeline, ATE
+    before settling). Cached: the tests that share it only read it."""
     from clients.evaluate import aligned_ate_rmse
     from graph.config import SessionConfig
     from graph.pipeline import SlamPipeline
 
     run = ring_laps(seed, n_scans)
     pipeline = SlamPipeline(SessionConfig(refinement={"corridor_constraints": corridor_constraints},
-                                          loop_closure={"corridor_searches": corridor_searches}))
+                                          loop_closure={"corridor_searches": corridor_searches},
+                                          lines={"enabled": lines}))
     feed_run(pipeline, run)
     before = aligned_ate_rmse(run.true_poses, pipeline.snapshot().poses)
     pipeline.settle()
