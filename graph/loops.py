@@ -103,6 +103,12 @@ class LoopVerifier:
         self._local_maps: OrderedDict[tuple, tuple] = OrderedDict()   # key -> (reference, grids, conditioning)
         self.reason = ""
 
+    def __getstate__(self) -> dict:
+        """Pickled without its cache (for the child process): the maps are made again there."""
+        state = dict(self.__dict__)
+        state["_local_maps"] = OrderedDict()
+        return state
+
     def run(self, job: VerifyJob) -> VerifyOutcome:
         """Match keyframe k's points against j's local map; no match when it is not convincing."""
         counts: dict[str, int] = {}

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import pickle
 import multiprocessing.forkserver
 from collections import deque
 
@@ -69,7 +70,13 @@ def _serve(conn, verifier: LoopVerifier) -> None:
             outcome = _run(verifier, kind, payload)
         except Exception as exc:      # handed back and raised in the parent, as in its own thread
             outcome = exc
-        conn.send(outcome)
+        try:
+            try:
+                conn.send(outcome)
+            except (TypeError, AttributeError, pickle.PicklingError):   # an exception that cannot travel
+                conn.send(RuntimeError(f"in the frontend job process: {outcome!r}"))
+        except OSError:               # the parent has gone or closed its end
+            return
 
 
 class Offload:

@@ -83,7 +83,7 @@ class SlamPipeline:
         self._icp = icp_params(sm)
         self._loops = LoopCloser(c.loop_closure, self._icp, sm.covariance_inflation)
         self._offload = Offload(self._loops.verifier, c.background)
-        self._searches: deque[_Search] = deque()   # the loop search not landed yet
+        self._search: _Search | None = None         # the loop search not landed yet
         self._line_wait: deque[tuple] = deque()  # (ticket, node, base2map) of the keyframes' segments
         self._path_m: list[float] = []          # distance travelled to each keyframe
         self._chain: list[np.ndarray] = []      # keyframe poses composed from sequential edges only
@@ -269,8 +269,7 @@ class SlamPipeline:
         proposed, so every decision of the search is the one it would take with the loop added
         at once. Only the factors arrive a keyframe later.
         """
-        while self._searches:
-            self._land_search(self._searches.popleft())
+        self._land_search()
         t0 = time.perf_counter()
         poses = self._graph.poses()
         path = np.asarray(self._path_m)
@@ -280,11 +279,15 @@ class SlamPipeline:
             job = self._loops.prepare(j, k, poses, np.asarray(self._chain), drift,
                                       [kf.scan for kf in self._keyframes], points_base)
             if job is not None:
-                self._searches.append(_Search(job, self._offload.submit("verify", job), poses, drift))
+                self._search = _Search(job, self._offload.submit("verify", job), poses, drift)
         self._add_time("loop_search", t0)
 
-    def _land_search(self, search: _Search) -> None:
-        """Book a search's outcome; gate its match against the estimate it was made from and add what passes."""
+    def _land_search(self) -> None:
+        """Book the outcome of the search in flight, if any; gate its match against the estimate it was made
+        from and add what passes."""
+        search, self._search = self._search, None
+        if search is None:
+            return
         t0 = time.perf_counter()
         found = self._loops.finish(search.job, self._offload.collect(search.ticket))
         self._add_time("loop_search", t0)
@@ -396,8 +399,7 @@ class SlamPipeline:
         """The session is idle: observe the lines and land the loop still in flight, settle loop conflicts
         left waiting; refine the map if the config asks (graph.refinement), keyframes not yet refined."""
         self._land_lines()
-        while self._searches:
-            self._land_search(self._searches.popleft())
+        self._land_search()
         t0 = time.perf_counter()
         if self._graph.pending:
             self._graph.update()      # the last keyframes' walls
