@@ -134,9 +134,14 @@ class Offload:
         return outcome
 
     def close(self) -> None:
-        """Stop the child; the jobs still queued run here when collected. (The child also stops by
-        itself when this object goes: its pipe closes.)"""
+        """Stop the child for good; the jobs still queued run here when collected. (The child also
+        stops by itself when this object goes: its pipe closes.)"""
         self._background = False
+        self.stop()
+
+    def stop(self) -> None:
+        """Stop the child until the next job (an idle session holds no process); the jobs still
+        queued run here when collected."""
         if self._conn is not None:
             self._conn.close()
         if self._process is not None:
@@ -144,6 +149,8 @@ class Offload:
             if self._process.is_alive():
                 self._process.terminate()
         self._conn = self._process = None
+        # jobs sent but not answered run here when collected (a later child knows nothing of them)
+        self._queue = deque((t, kind, payload, False) for t, kind, payload, _ in self._queue)
 
     def _receive(self):
         try:
@@ -172,5 +179,3 @@ class Offload:
     def _lost(self, exc: BaseException) -> None:
         log.warning("the frontend job process is gone (%r): running its jobs in this process from now on", exc)
         self.close()
-        # jobs sent but not answered run here when collected
-        self._queue = deque((t, kind, payload, False) for t, kind, payload, _ in self._queue)

@@ -426,8 +426,13 @@ class SlamPipeline:
         self._refinement_corridor += sum(c.corridor for c in constraints)
         self._add_time("refinement", t0)
 
+    def release(self) -> None:
+        """Stop the child process of frontend jobs until there is work again: an idle session holds
+        no process. The map does not change."""
+        self._offload.stop()
+
     def close(self) -> None:
-        """Stop the child process of frontend jobs, if any (the session can go on without it)."""
+        """Stop the child process of frontend jobs for good (the session can go on without it)."""
         self._offload.close()
 
     def line_landmarks(self) -> dict[int, np.ndarray]:

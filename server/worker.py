@@ -51,6 +51,7 @@ PipelineFactory = Callable[[SessionConfig], Any]
 FETCH_BATCHES = 16         # batches read from the store per round trip
 PUBLISH_INTERVAL_S = 0.2   # while catching up, publish at most this often
 SETTLE_AFTER_S = 0.5       # idle this long before computing covariances (a flush does not wait)
+RELEASE_AFTER_S = 30.0     # settled and idle this long: the pipeline gives back its child process
 TURN_MESSAGES = 500        # odometry / wheel / IMU messages applied in one turn of the compute slots
 
 
@@ -144,6 +145,7 @@ class SessionWorker:
         self._state = "starting"
         self._errors = 0
         self._last_error: str | None = None
+        self._released = False          # the pipeline gave back its child process (RELEASE_AFTER_S)
         self._odometry_processed = 0
         self._scans_processed = 0
         self._wheels_processed = 0
@@ -249,6 +251,13 @@ class SessionWorker:
             action = self._next_action(idle_since)
             if action == "stop":
                 return
+            if action == "release":
+                release = getattr(pipeline, "release", None)   # its child process, until there is work again
+                if release is not None:
+                    self._guard(release)
+                self._released = True
+                continue
+            self._released = False
             if action == "process":
                 if not self._process_some(pipeline):  # session deleted under us; wait to be stopped
                     with self._cond:
@@ -279,7 +288,13 @@ class SessionWorker:
                 if self._processed_seq > self._published.seq:
                     return "publish"
                 if self._published.settled:
-                    self._cond.wait()
+                    release_s = idle_since + RELEASE_AFTER_S - time.monotonic()
+                    if self._released:
+                        self._cond.wait()
+                    elif release_s <= 0:
+                        return "release"
+                    else:
+                        self._cond.wait(release_s)
                     continue
                 wait_s = idle_since + SETTLE_AFTER_S - time.monotonic()
                 if self._settle_requested or wait_s <= 0:

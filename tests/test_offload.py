@@ -24,13 +24,18 @@ def run():
     return simulate_run(l_shaped_floor(), N_SCANS, np.random.default_rng(0), "medium")
 
 
-def mapped(run, background: bool, kill_child_after: int | None = None) -> SlamPipeline:
-    """The run through a pipeline with lines on, settled (refinement too); the child killed midway if asked."""
+def mapped(run, background: bool, kill_child_after: int | None = None,
+           release_after: int | None = None) -> SlamPipeline:
+    """The run through a pipeline with lines on, settled (refinement too); the child killed, or released
+    as an idle session's is, midway if asked."""
     pipeline = SlamPipeline(SessionConfig(background=background, lines={"enabled": True}))
     for i in range(N_SCANS):
         if i == kill_child_after:
             assert pipeline.status()["background"]["child_process"]
             os.kill(pipeline._offload.pid, signal.SIGKILL)
+        if i == release_after:
+            pipeline.release()
+            assert not pipeline.status()["background"]["child_process"]
         pipeline.add_odometry(float(run.stamps[i]), run.odom_poses[i])
         pipeline.add_scan(run.scans[i])
     pipeline.settle()
@@ -69,6 +74,13 @@ def test_a_killed_child_loses_nothing(run, in_thread):
     pipeline = mapped(run, background=True, kill_child_after=N_SCANS // 2)
     assert not pipeline.status()["background"]["child_process"]     # the session thread took over
     assert_same_map(pipeline, in_thread)
+
+
+def test_a_released_child_comes_back_with_the_next_job_and_the_same_map(run, in_thread):
+    pipeline = mapped(run, background=True, release_after=N_SCANS // 2)
+    assert pipeline.status()["background"]["child_process"]          # a new one, for the second half
+    assert_same_map(pipeline, in_thread)
+    pipeline.close()
 
 
 def test_a_job_that_fails_in_the_child_fails_in_the_caller():

@@ -1,6 +1,8 @@
 """SessionManager + workers in-process: ordering, flush, and pipeline errors that must not kill a worker."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -26,6 +28,9 @@ class RecordingPipeline:
 
     def status(self):
         return {"keyframes": len(self.calls)}
+
+    def release(self):
+        self.calls.append(("release",))
 
     def snapshot(self, with_covariance=False):
         stamps = np.array([c[1] for c in self.calls if c[0] == "scan"])
@@ -92,5 +97,36 @@ def test_restart_replays_the_log(tmp_path):
         assert m.worker(sid).flush(10.0)
         assert m.worker(sid).published.snapshot.stamps.tolist() == [1.0, 3.0]
         assert m.status(m.get(sid))["batches_processed"] == 2
+    finally:
+        m.stop()
+
+
+def test_an_idle_session_releases_its_pipeline_child_and_gets_it_back(tmp_path, monkeypatch):
+    monkeypatch.setattr("server.worker.RELEASE_AFTER_S", 0.3)
+    made = []
+
+    def factory(config):
+        made.append(RecordingPipeline(config))
+        return made[-1]
+
+    m = SessionManager(SqliteStore(tmp_path / "s.sqlite3"), factory)
+    m.start()
+    try:
+        sid = m.create("t", None).id
+        m.append(sid, batch("a", [1.0]))
+        assert m.worker(sid).flush(10.0)
+
+        def releases():
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline and made[0].calls[-1] != ("release",):
+                time.sleep(0.05)
+            return made[0].calls.count(("release",))
+
+        assert releases() == 1
+        time.sleep(0.5)
+        assert made[0].calls.count(("release",)) == 1          # once per idle spell
+        m.append(sid, batch("b", [3.0]))                       # work again, then idle again
+        assert m.worker(sid).flush(10.0) and m.worker(sid).published.snapshot.stamps.tolist() == [1.0, 3.0]
+        assert releases() == 2
     finally:
         m.stop()
