@@ -216,9 +216,9 @@ class SlamPipeline:
 
         if self._is_keyframe(delta, scan.stamp - last.stamp):
             kf_pose = self._graph.pose(last.node)
-            node = self._graph.add_next(compose(kf_pose, delta))
+            estimate = compose(kf_pose, delta)
+            node = self._graph.add_next(estimate)
             self._graph.add_between(last.node, node, delta, inverse_psd(start_to_end_frame(delta, cov)), kind)
-            self._submit_lines(node, compose(kf_pose, delta), points_laser, scan.angle_increment)
             self._land_lines(node - LINE_LAG_KEYFRAMES)
             t0 = time.perf_counter()
             self._graph.update()
@@ -233,6 +233,8 @@ class SlamPipeline:
             self._scan_rel.append(np.zeros(3))
             if self.config.loop_closure.enabled and self.config.fusion is not FusionMode.odometry:
                 self._close_loops(node, points_base)
+            # after the loop search, so that the child verifies first: its outcome is wanted sooner
+            self._submit_lines(node, estimate, points_laser, scan.angle_increment)
             self._rebuild_reference()
         else:
             self._scan_kf.append(last.node)
