@@ -40,7 +40,8 @@ KINDS = ("verify", "segments", "refine")
 
 def _forkserver():
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["graph.offload"])
+    # the main module too, once, rather than in every child (a service's entry point imports its CLI)
+    ctx.set_forkserver_preload(["__main__", "graph.offload"])
     return ctx
 
 
