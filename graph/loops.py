@@ -16,6 +16,11 @@ not where along it the scan sits. Such a loop keeps what it knows: its
 along-track information is marginalised out and its along-track offset is the
 estimate's, so a slide along the walls can neither pull the map nor fail the
 gates (``loop_closure.corridor_loops``; off, corridor matches are refused).
+
+The work is split so that the scan matching can run in another process: ``LoopCloser``
+proposes a candidate and ``prepare``s a self-contained ``VerifyJob``; ``LoopVerifier.run``
+(pure, but for a cache of local maps) turns it into a ``VerifyOutcome``; ``LoopCloser.finish``
+books it and ``gate`` decides. ``LoopCloser.verify`` does all three in the calling thread.
 """
 from __future__ import annotations
 
@@ -91,7 +96,7 @@ class LoopVerifier:
     """The scan matching of loop verification: correlative search, ICP, quality gates.
 
     Holds nothing but a cache of local maps (each a pure function of its job's keyframes), so
-    it gives the same outcome for the same job in any process (graph.loop_worker).
+    it gives the same outcome for the same job in any process (graph.offload).
     """
 
     MAX_CACHED_MAPS = 256
