@@ -48,8 +48,11 @@ def _forkserver():
 def start_forkserver() -> None:
     """Start the interpreter the children are forked from (about half a second), so that a session's
     first job does not wait for it. A service calls this at start-up; it is otherwise started on first use."""
-    _forkserver()
-    multiprocessing.forkserver.ensure_running()
+    try:
+        _forkserver()
+        multiprocessing.forkserver.ensure_running()
+    except (OSError, ValueError) as exc:      # the sessions will run their jobs in their own threads
+        log.warning("cannot start the forkserver for frontend jobs: %s", exc)
 
 
 def _run(verifier: LoopVerifier, kind: str, payload):
