@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
-import pickle
 import multiprocessing.forkserver
+import pickle
 from collections import deque
 
 from graph.line_map import scan_segments
@@ -32,10 +32,8 @@ from graph.refinement import refinement_constraints
 
 log = logging.getLogger(__name__)
 
-_LOST = object()   # a job the child did not answer
-
-
 KINDS = ("verify", "segments", "refine")
+_LOST = object()   # a job the child did not answer
 
 
 def _forkserver():
