@@ -238,8 +238,6 @@ class LoopCloser:
 
     def __init__(self, cfg: LoopClosure, icp: IcpParams, covariance_inflation: float):
         self.cfg = cfg
-        self.icp = icp
-        self.inflation = covariance_inflation
         self.counters = LoopCounters()
         self._pending: list[LoopMatch] = []
         self._last: LoopMatch | None = None        # the last loop accepted (paces the search)

@@ -178,7 +178,7 @@ class SlamPipeline:
         if added:
             t0 = time.perf_counter()
             self._graph.update()
-            self.counters.timings_s["optimisation"] += time.perf_counter() - t0
+            self._add_time("optimisation", t0)
 
     def _process(self, scan: LaserScan, odom: np.ndarray, odom_cov) -> None:
         self._scan_odom.append(np.asarray(odom, float))
@@ -222,7 +222,7 @@ class SlamPipeline:
             self._land_lines(node - LINE_LAG_KEYFRAMES)
             t0 = time.perf_counter()
             self._graph.update()
-            self.counters.timings_s["optimisation"] += time.perf_counter() - t0
+            self._add_time("optimisation", t0)
             self._add_keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser)
             if matched is not None:
                 self._calibration.update(raw_odom, matched.pose, matched.information)
@@ -248,7 +248,7 @@ class SlamPipeline:
             return delta_odom, cov_odom, "odometry", None
         t0 = time.perf_counter()
         result = self._matcher.match(points_base, delta_odom, cov_odom)
-        self.counters.timings_s["scan_matching"] += time.perf_counter() - t0
+        self._add_time("scan_matching", t0)
         if result is None:
             return delta_odom, cov_odom, "odometry", None
         inflation = self.config.scan_matching.covariance_inflation
@@ -260,7 +260,7 @@ class SlamPipeline:
         icp_info = result.information / inflation
         fused = covariance_intersection(delta_odom, inverse_psd(cov_odom), result.pose, icp_info,
                                         self.config.ci_criterion)
-        self.counters.timings_s["fusion"] += time.perf_counter() - t0
+        self._add_time("fusion", t0)
         return fused.mean, fused.covariance, "fused", result
 
     def _close_loops(self, k: int, points_base: np.ndarray) -> None:
@@ -359,8 +359,6 @@ class SlamPipeline:
         (frontends.line_association); the factors measure them in the laser frame.
         """
         lc = self.config.lines
-        if not lc.enabled:
-            return
         t0 = time.perf_counter()
         ids = associate_segments(self._line_map, segments, compose(base2map, self._base2laser))
         seen = set()
@@ -374,8 +372,7 @@ class SlamPipeline:
             seen.add(k)
         for k in [k for k in self._line_tracks if k not in seen]:
             self._land_track(self._line_tracks.pop(k))
-        timings = self.counters.timings_s
-        timings["lines"] = timings.get("lines", 0.0) + time.perf_counter() - t0
+        self._add_time("lines", t0)
 
     def _land_track(self, track) -> None:
         """A wall's run of sightings into the graph at once: one landmark and a factor per sighting.
@@ -406,7 +403,7 @@ class SlamPipeline:
         if self._graph.pending:
             self._graph.update()      # the last keyframes' walls
         self._retract_contradicted_loops(paced=False)
-        self.counters.timings_s["optimisation"] += time.perf_counter() - t0
+        self._add_time("optimisation", t0)
         cfg = self.config.refinement
         if not cfg.enabled or len(self._keyframes) <= self._refined:
             return
