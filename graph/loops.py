@@ -99,7 +99,11 @@ class LoopVerifier:
     it gives the same outcome for the same job in any process (graph.offload).
     """
 
-    MAX_CACHED_MAPS = 256
+    # Its hits come from consecutive keyframes verified against the same place, so a few maps
+    # keep them all: an Intel replay's verification takes as long with 8 as with 256 (2.6 s), and
+    # its largest cache holds 10 MB instead of 137 (ACES: 36 MB instead of 148). A session's child
+    # process holds one of these for as long as it runs.
+    MAX_CACHED_MAPS = 8
 
     def __init__(self, cfg: LoopClosure, icp: IcpParams, covariance_inflation: float):
         self.cfg = cfg
@@ -107,6 +111,11 @@ class LoopVerifier:
         self.inflation = covariance_inflation
         self._local_maps: OrderedDict[tuple, tuple] = OrderedDict()   # key -> (reference, grids, conditioning)
         self.reason = ""
+
+    @property
+    def cached_maps(self) -> int:
+        """How many local maps the cache holds."""
+        return len(self._local_maps)
 
     def __getstate__(self) -> dict:
         """Pickled without its cache (for the child process): the maps are made again there."""

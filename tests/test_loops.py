@@ -11,7 +11,7 @@ from frontends.icp import IcpParams
 from frontends.pose2d import between, compose, invert, wrap_angle
 from frontends.submap import OrientedScan, orient_scan
 from graph.config import LoopClosure
-from graph.loops import CORRIDOR_ALONG_SIGMA_M, LoopCloser
+from graph.loops import CORRIDOR_ALONG_SIGMA_M, LoopCloser, LoopVerifier
 from worlds import ROOM_LASER, ROOM_WALLS
 
 LAP_M = 16.0                        # the square room's route: a 4 m square
@@ -158,6 +158,31 @@ def test_verify_refines_a_near_guess_when_drift_is_small(laps):
     dist_m, angle_deg = loop_error(m, laps)
     assert dist_m < 0.03 and angle_deg < 1.0, f"off by {dist_m:.3f} m, {angle_deg:.2f} deg"
     assert lc.counters.verified == 1
+
+
+def test_a_local_map_the_verifier_dropped_is_made_again_the_same(laps):
+    """The verifier keeps only a few local maps (a session's child process holds it for as long
+    as it runs); one it dropped gives the same match, to the last digit, when made again."""
+    drift = laps.drift_var(DRIFT_LARGE)
+    k = laps.at_path(LAP_M + 3.0)
+    est = laps.poses.copy()
+    est[k] = displaced(laps.poses[k], 0.0)
+    lc = closer()
+    j = lc.propose(k, est, laps.path_m, drift)
+    job = lc.prepare(j, k, est, laps.poses, drift, laps.scans, laps.scans[k].points)
+    first = lc.verifier.run(job)
+    assert first.match is not None, first.reason
+
+    others = [int(o) for o in np.linspace(1, k - 20, LoopVerifier.MAX_CACHED_MAPS + 2).astype(int) if o != j]
+    assert len(set(others)) > LoopVerifier.MAX_CACHED_MAPS
+    for o in others:
+        lc.verifier.run(lc.prepare(o, k, est, laps.poses, drift, laps.scans, laps.scans[k].points))
+        assert lc.verifier.cached_maps <= LoopVerifier.MAX_CACHED_MAPS
+
+    again = lc.verifier.run(job)
+    assert again.match is not None, again.reason
+    np.testing.assert_array_equal(again.match.measurement, first.match.measurement)
+    np.testing.assert_array_equal(again.match.covariance, first.match.covariance)
 
 
 def test_a_scan_from_another_building_is_rejected_and_paces_retries(laps):
