@@ -13,7 +13,10 @@ processed every scan it sent. Without ``url`` the bench starts its own server
 Reported: batch POST and map GET latencies (p50, p99, max), errors (any reply
 other than the expected 2xx, or no reply), throughput (scans acknowledged per
 second while posting, and scans processed per second until every robot's flush
-returned), and the server's peak resident memory (VmHWM of /proc/<pid>/status).
+returned), the server's peak resident memory (VmHWM of /proc/<pid>/status), and the peak
+of the memory the server and every process under it hold together (its forkserver and the
+sessions' frontend processes, graph.offload), as the sum of their proportional set sizes
+sampled every quarter second, so that pages they share count once.
 Requests are bounded: robots x batches POSTs, at most that many map GETs, one
 flush per robot; the bench stops by itself.
 """
@@ -72,6 +75,67 @@ def peak_rss_mb(pid: int | None) -> float | None:
     except OSError:
         return None
     return None
+
+
+def tree_pss_mb(pid: int | None) -> tuple[float, int] | None:
+    """(MiB, processes): the proportional set size of process ``pid`` and every process under it,
+    summed; None when ``pid`` is unknown. Processes that end while it reads are left out."""
+    if pid is None or not os.path.exists(f"/proc/{pid}"):
+        return None
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        ppid = int(stat[stat.rindex(")") + 2:].split()[1])     # the name may hold spaces and brackets
+        children.setdefault(ppid, []).append(int(entry))
+    total_kb, count, todo = 0, 0, [pid]
+    while todo:
+        p = todo.pop()
+        todo.extend(children.get(p, []))
+        kb = _status_kb(f"/proc/{p}/smaps_rollup", "Pss:") or _status_kb(f"/proc/{p}/status", "VmRSS:")
+        if kb is not None:
+            total_kb, count = total_kb + kb, count + 1
+    return (round(total_kb / 1024.0, 1), count) if count else None
+
+
+def _status_kb(path: str, key: str) -> int | None:
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith(key):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+class _MemorySampler(threading.Thread):
+    """Samples ``tree_pss_mb(pid)`` until stopped; keeps the largest sum and process count."""
+
+    def __init__(self, pid: int | None, period_s: float = 0.25):
+        super().__init__(name="memory-sampler", daemon=True)
+        self.pid, self.period_s = pid, period_s
+        self.peak_mb: float | None = None
+        self.peak_processes: int | None = None
+        self._stop_event = threading.Event()
+
+    def run(self) -> None:
+        while True:
+            sample = tree_pss_mb(self.pid)
+            if sample is not None:
+                self.peak_mb = max(self.peak_mb or 0.0, sample[0])
+                self.peak_processes = max(self.peak_processes or 0, sample[1])
+            if self._stop_event.wait(self.period_s):
+                return
+
+    def stop(self) -> None:
+        self._stop_event.set()
+        self.join()
 
 
 def robot_batches(index: int, scans: int, per_batch: int, n_beams: int, scan_period_s: float,
@@ -158,6 +222,7 @@ def bench_load(robots: int = 16, scans: int = 150, url: str | None = None, per_b
     period_s = per_batch * scan_period_s / speedup
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
     server = None if url is not None else _OwnServer.start(api_key)
+    sampler = None
     try:
         if server is not None:
             url, server_pid = server.url, server.pid
@@ -168,6 +233,8 @@ def bench_load(robots: int = 16, scans: int = 150, url: str | None = None, per_b
         threads = [threading.Thread(target=lambda i=i: results.__setitem__(i, _drive(
             url, i, robots, runs[i], period_s, map_every, start_at, headers, flush_timeout_s)), name=f"robot-{i}")
             for i in range(robots)]
+        sampler = _MemorySampler(server_pid)
+        sampler.start()
         for t in threads:
             t.start()
         for t in threads:
@@ -175,6 +242,8 @@ def bench_load(robots: int = 16, scans: int = 150, url: str | None = None, per_b
         wall_s = time.monotonic() - start_at
         peak_mb = peak_rss_mb(server_pid)
     finally:
+        if sampler is not None:
+            sampler.stop()
         if server is not None:
             server.stop()
     figures = [r or RobotFigures(errors=["robot thread died"]) for r in results]
@@ -195,6 +264,7 @@ def bench_load(robots: int = 16, scans: int = 150, url: str | None = None, per_b
         "ack_scans_per_s": round(sent / posting_s, 1) if posting_s > 0 else None,
         "processed_scans_per_s": round(processed / wall_s, 1) if wall_s > 0 else None,
         "wall_s": round(wall_s, 1), "server_peak_rss_mb": peak_mb,
+        "total_peak_pss_mb": sampler.peak_mb, "peak_processes": sampler.peak_processes,
     }
     for e in errors[:10]:
         emit(f"error: {e}")
@@ -210,7 +280,8 @@ def format_report(r: dict[str, Any]) -> str:
         f"map.png GET p50 {r['map_p50_ms']} ms  p99 {r['map_p99_ms']} ms  max {r['map_max_ms']} ms",
         f"throughput  {r['ack_scans_per_s']} scans/s acknowledged, {r['processed_scans_per_s']} scans/s processed "
         f"({r['scans_processed']} of {r['scans_acknowledged']})",
-        f"server peak RSS {r['server_peak_rss_mb']} MiB",
+        f"server peak RSS {r['server_peak_rss_mb']} MiB; with its frontend processes "
+        f"({r['peak_processes']} processes at most) {r['total_peak_pss_mb']} MiB PSS at peak",
     ])
 
 

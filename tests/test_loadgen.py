@@ -1,12 +1,15 @@
-"""``cairn bench load`` on a small scale: it drives robots concurrently, counts errors, reads the server's memory."""
+"""``cairn bench load`` on a small scale: it drives robots concurrently, counts errors, reads the memory of
+the server and of the processes under it."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 
 from conftest import LiveServer
 
 from clients.cli import main
-from clients.loadgen import bench_load, peak_rss_mb
+from clients.loadgen import bench_load, peak_rss_mb, tree_pss_mb
 
 KEY = "load-key-0123456789abcdef"
 
@@ -24,6 +27,9 @@ def test_robots_against_a_running_server_with_a_key(tmp_path):
     assert report["scans_acknowledged"] == report["scans_processed"] == 60
     assert 0 < report["post_p50_ms"] <= report["post_p99_ms"] <= report["post_max_ms"]
     assert report["server_peak_rss_mb"] > 50
+    # the server, its forkserver and a frontend process per session (graph.offload)
+    assert report["peak_processes"] >= 2 + 3
+    assert report["total_peak_pss_mb"] > 50
 
 
 def test_wrong_key_counts_as_errors(tmp_path):
@@ -48,3 +54,16 @@ def test_the_command_starts_its_own_server_and_ends_with_json(capsys):
 
 def test_peak_rss_of_an_unknown_process_is_none():
     assert peak_rss_mb(None) is None and peak_rss_mb(2 ** 22 + 12345) is None
+
+
+def test_the_memory_of_a_process_tree_counts_every_process_under_it():
+    alone = tree_pss_mb(os.getpid())
+    assert alone is not None and alone[0] > 10
+    child = subprocess.Popen(["sleep", "5"])
+    try:
+        with_child = tree_pss_mb(os.getpid())
+        assert with_child[1] == alone[1] + 1
+    finally:
+        child.kill()
+        child.wait()
+    assert tree_pss_mb(None) is None and tree_pss_mb(2 ** 22 + 12345) is None
