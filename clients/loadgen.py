@@ -115,7 +115,8 @@ def _status_kb(path: str, key: str) -> int | None:
 
 
 class _MemorySampler(threading.Thread):
-    """Samples ``tree_pss_mb(pid)`` until stopped; keeps the largest sum and process count."""
+    """Samples ``tree_pss_mb(pid)`` until stopped, and once more then; keeps the largest sum and
+    process count. (The last sample sees every process a run too short for the period started.)"""
 
     def __init__(self, pid: int | None, period_s: float = 0.25):
         super().__init__(name="memory-sampler", daemon=True)
@@ -125,17 +126,21 @@ class _MemorySampler(threading.Thread):
         self._stop_event = threading.Event()
 
     def run(self) -> None:
-        while True:
-            sample = tree_pss_mb(self.pid)
-            if sample is not None:
-                self.peak_mb = max(self.peak_mb or 0.0, sample[0])
-                self.peak_processes = max(self.peak_processes or 0, sample[1])
-            if self._stop_event.wait(self.period_s):
-                return
+        self._sample()
+        while not self._stop_event.wait(self.period_s):
+            self._sample()
 
     def stop(self) -> None:
-        self._stop_event.set()
-        self.join()
+        if not self._stop_event.is_set():
+            self._stop_event.set()
+            self.join()
+            self._sample()
+
+    def _sample(self) -> None:
+        sample = tree_pss_mb(self.pid)
+        if sample is not None:
+            self.peak_mb = max(self.peak_mb or 0.0, sample[0])
+            self.peak_processes = max(self.peak_processes or 0, sample[1])
 
 
 def robot_batches(index: int, scans: int, per_batch: int, n_beams: int, scan_period_s: float,
@@ -240,6 +245,7 @@ def bench_load(robots: int = 16, scans: int = 150, url: str | None = None, per_b
         for t in threads:
             t.join()
         wall_s = time.monotonic() - start_at
+        sampler.stop()
         peak_mb = peak_rss_mb(server_pid)
     finally:
         if sampler is not None:
