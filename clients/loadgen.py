@@ -65,16 +65,8 @@ def percentile_ms(samples: list[float], q: float) -> float | None:
 
 def peak_rss_mb(pid: int | None) -> float | None:
     """VmHWM (peak resident set) of process ``pid``, MiB; None when unknown."""
-    if pid is None:
-        return None
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return round(int(line.split()[1]) / 1024.0, 1)
-    except OSError:
-        return None
-    return None
+    kb = None if pid is None else _status_kb(f"/proc/{pid}/status", "VmHWM:")
+    return None if kb is None else round(kb / 1024.0, 1)
 
 
 def tree_pss_mb(pid: int | None) -> tuple[float, int] | None:
@@ -104,6 +96,7 @@ def tree_pss_mb(pid: int | None) -> tuple[float, int] | None:
 
 
 def _status_kb(path: str, key: str) -> int | None:
+    """The kB figure of the ``key`` line of a /proc status-style file; None when unreadable."""
     try:
         with open(path) as f:
             for line in f:
