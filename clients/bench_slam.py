@@ -212,22 +212,50 @@ def feed_log(pipeline, carmen: CarmenLog) -> None:
         pipeline.add_scan(carmen.laser_scan(i))
 
 
+def feed_log_as_wheels(pipeline, carmen: CarmenLog, streams) -> None:
+    """Feed a log as ``cairn replay --odometry-source wheels`` posts it: per scan the synthesised
+    IMU and wheel messages (``streams``, :func:`clients.replay.wheel_streams`) up to one wheel
+    period past it, in the order the server applies them, then the scan."""
+    from clients.replay import WHEEL_RATE_HZ
+    from graph.measurement_input import raw_odometry_in_order
+
+    lo = -math.inf
+    for i, s in enumerate(carmen):
+        hi = math.inf if i == len(carmen) - 1 else s.stamp + 1.0 / WHEEL_RATE_HZ
+        for kind, m in raw_odometry_in_order(streams.imu_messages(lo, hi), streams.wheel_messages(lo, hi)):
+            if kind == "imu":
+                pipeline.add_imu(m["stamp"], m["yaw_rate"])
+            else:
+                pipeline.add_wheel_ticks(m["stamp"], m["left_ticks"], m["right_ticks"])
+        pipeline.add_scan(carmen.laser_scan(i))
+        lo = hi
+
+
 def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, Any] | None = None,
-                      budget_reference: Path | None = None) -> SlamRun:
+                      budget_reference: Path | None = None, odometry_source: str = "poses") -> SlamRun:
     """Feed the log to a fresh pipeline (odometry, then the scan, per record), settle it as the
     server does once the session is idle (map refinement, when configured); write the estimate.
 
     ``budget_reference``: a TUM reference to draw the run's error budget against
-    (:mod:`clients.error_budget`; after the timed replay)."""
+    (:mod:`clients.error_budget`; after the timed replay). ``odometry_source`` "wheels": the
+    log's odometry as synthesised wheel ticks and IMU yaw rates instead, with the session
+    config a wheels replay states (:func:`clients.replay.with_wheel_geometry`)."""
     # Imported here: gtsam loads only for this command
+    from clients.replay import OdometrySource, wheel_streams, with_wheel_geometry
     from graph.config import SessionConfig
     from graph.exports import write_tum_trajectory
     from graph.pipeline import SlamPipeline
 
-    session_config = SessionConfig.model_validate(dict(config or {}))
+    wheels = OdometrySource(odometry_source) is OdometrySource.wheels
+    config = with_wheel_geometry(config) if wheels else dict(config or {})
+    session_config = SessionConfig.model_validate(config)
+    streams = wheel_streams(carmen, config["wheels"]) if wheels else None
     t0 = time.perf_counter()
     pipeline = SlamPipeline(session_config)
-    feed_log(pipeline, carmen)
+    if wheels:
+        feed_log_as_wheels(pipeline, carmen, streams)
+    else:
+        feed_log(pipeline, carmen)
     pipeline.settle()
     snapshot = pipeline.snapshot()
     wall_s = time.perf_counter() - t0
@@ -243,13 +271,14 @@ def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, An
 
 
 def replay_over_http(carmen: CarmenLog, est_path: Path, url: str, session_name: str,
-                     config: Mapping[str, Any] | None = None) -> SlamRun:
+                     config: Mapping[str, Any] | None = None, odometry_source: str = "poses") -> SlamRun:
     """Replay the log into a new session of the server at ``url``; its trajectory to ``est_path``."""
     from clients.client import CairnClient
-    from clients.replay import replay_log
+    from clients.replay import OdometrySource, replay_log
 
     with CairnClient(url) as client:
-        result = replay_log(client, carmen, session_name, config=config, progress=False, tum_path=est_path)
+        result = replay_log(client, carmen, session_name, config=config, progress=False, tum_path=est_path,
+                            odometry_source=OdometrySource(odometry_source))
     return SlamRun(result.scans_sent, result.wall_s, est_path, result.status.get("pipeline") or {})
 
 
@@ -261,6 +290,7 @@ class _Job:
     via_http: str | None
     max_scans: int | None
     budget: bool = False
+    odometry_source: str = "poses"
 
 
 def _replay(job: _Job) -> SlamRun:
@@ -268,8 +298,10 @@ def _replay(job: _Job) -> SlamRun:
     if job.case.replica:
         carmen = perturbed(carmen, job.case.replica)
     if job.via_http:
-        return replay_over_http(carmen, job.est_path, job.via_http, f"bench-{job.case.name}", job.config)
-    return replay_in_process(carmen, job.est_path, job.config, job.case.ref_path if job.budget else None)
+        return replay_over_http(carmen, job.est_path, job.via_http, f"bench-{job.case.name}", job.config,
+                                job.odometry_source)
+    return replay_in_process(carmen, job.est_path, job.config, job.case.ref_path if job.budget else None,
+                             job.odometry_source)
 
 
 def time_split(status: Mapping[str, Any], wall_s: float) -> dict[str, float]:
@@ -284,19 +316,20 @@ def time_split(status: Mapping[str, Any], wall_s: float) -> dict[str, float]:
 
 def run_bench(cases: Sequence[BenchCase], out_dir: Path, scorer: Scorer, *,
               config: Mapping[str, Any] | None = None, via_http: str | None = None,
-              max_scans: int | None = None, jobs: int = 1, budget: bool = False,
+              max_scans: int | None = None, jobs: int = 1, budget: bool = False, odometry_source: str = "poses",
               on_result: Callable[[RunResult], None] = lambda r: None) -> list[RunResult]:
     """Replay every case (``jobs`` at a time, in worker processes), score each estimate.
 
     Estimates go to ``out_dir/{case}.est.tum``; ``on_result`` sees each scored run in case order.
-    ``budget``: also each run's error budget (in-process replays only).
+    ``budget``: also each run's error budget (in-process replays only). ``odometry_source``
+    "wheels": each log's odometry replayed as synthesised wheel ticks and IMU yaw rates.
     """
     if budget and via_http:
         raise BenchError("an error budget needs the pose graph: replay in-process (no via_http)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    todo = [_Job(c, out_dir / f"{c.name}.est.tum", dict(config) if config else None, via_http, max_scans, budget)
-            for c in cases]
+    todo = [_Job(c, out_dir / f"{c.name}.est.tum", dict(config) if config else None, via_http, max_scans, budget,
+                 odometry_source) for c in cases]
     results = []
     with _executor(jobs) as pool:
         for job, run in zip(todo, pool.map(_replay, todo)):
@@ -471,7 +504,7 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
                config: Mapping[str, Any] | None = None, via_http: str | None = None,
                out_dir: str | Path = "bench-out", jobs: int = 1, max_scans: int | None = None,
                consistency: bool = False, budget: bool = False, replicas: int = 0, floor: bool = False,
-               emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
+               odometry_source: str = "poses", emit: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
     """Make the noisy logs, replay and score every (building, level, seed); the report's JSON object.
 
     ``emit`` receives the table as it grows (header, one row per run, then the summary).
@@ -481,7 +514,9 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
     also replay each log that many more times, its odometry perturbed (:func:`perturbed`); the
     summary stays on the logs as made, the sensitivity table shows the spread. ``floor``: also
     each building's scan floor (:mod:`clients.scan_floor`): how far its reference's own scans
-    pull away from it, with ideal odometry.
+    pull away from it, with ideal odometry. ``odometry_source`` "wheels": replay each log's
+    odometry as the synthesised wheel ticks and IMU yaw rates of ``cairn replay --odometry-source
+    wheels``.
     """
     shared = check_shared_dir(shared)
     out_dir = Path(out_dir)
@@ -491,10 +526,12 @@ def bench_slam(shared: str | Path | None = None, buildings: Sequence[str] = BUIL
     cases = [c.replicated(i) for c in cases for i in range(replicas + 1)]
     emit(table_header())
     results = run_bench(cases, out_dir, referee_scorer(shared), config=config, via_http=via_http,
-                        max_scans=max_scans, jobs=jobs, budget=budget, on_result=lambda r: emit(table_row(r)))
+                        max_scans=max_scans, jobs=jobs, budget=budget, odometry_source=odometry_source,
+                        on_result=lambda r: emit(table_row(r)))
     report = report_dict(results, {"shared": str(shared), "out": str(out_dir), "config": config,
                                    "via_http": via_http, "jobs": jobs, "max_scans": max_scans,
-                                   "replicas": replicas, "scorer": "shared/bench/score.py"})
+                                   "replicas": replicas, "odometry_source": odometry_source,
+                                   "scorer": "shared/bench/score.py"})
     emit("")
     emit(format_summary(report["summary"]))
     if replicas:

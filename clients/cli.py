@@ -212,7 +212,7 @@ def _bench_slam_command(args: argparse.Namespace) -> int:
                         config=parse_config(args.config), via_http=args.via_http, out_dir=args.out,
                         jobs=args.jobs, max_scans=args.max_scans, consistency=args.consistency,
                         budget=args.budget, replicas=args.replicas, floor=args.floor,
-                        emit=lambda line: print(line, flush=True))
+                        odometry_source=args.odometry_source, emit=lambda line: print(line, flush=True))
     print(json.dumps(report))
     return 0
 
@@ -329,6 +329,9 @@ def _add_bench_commands(commands) -> None:
                    help="also each building's scan floor: its reference re-solved with its own scans' "
                         "pairwise alignments and ideal odometry, to show how far the scans disagree with it "
                         "(about 5-10 s per building)")
+    p.add_argument("--odometry-source", choices=[s.value for s in OdometrySource], default="poses",
+                   help="poses: each log's odometry poses; wheels: encoder ticks and IMU yaw rates synthesised "
+                        "from them, as cairn replay --odometry-source wheels sends them (default poses)")
     p.set_defaults(run=_bench_slam_command)
     p = benches.add_parser(
         "pso", help="seed 000 Fig. 6: PSO vs a local optimiser aligning 2, 4 and 7 segments to a line map",

@@ -12,6 +12,7 @@ server restart or a lost reply is safe: the server applies each batch once.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from enum import Enum
@@ -173,13 +174,26 @@ SYNTHETIC_YAW_RATE_SIGMA = 0.05   # rad/s/sqrt(Hz): odometry-grade heading, as t
 
 
 def with_wheel_geometry(config: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The config with its ``wheels`` section complete (defaults filled in), so the session states it."""
-    from graph.config import WheelConfig  # pydantic only; kept off the import path of the poses replay
+    """The config with its ``wheels`` section complete (defaults filled in), so the session states it.
+
+    The synthesised streams carry the log's odometry error, not an encoder's or a gyro's, so
+    unless the caller says otherwise they are declared as that error is:
+
+    * each wheel's distance with the session's ``odometry_noise`` translation sigma per metre
+      (``alpha1``, along x and y alike) as the two wheels' mean: sqrt(2) times it per wheel;
+    * the yaw rate odometry-grade (``SYNTHETIC_YAW_RATE_SIGMA``).
+
+    (Heading from the ticks instead, ``use_imu_yaw`` false, would declare it far vaguer than
+    it is: with these wheels' noise and track width, 0.4 rad per metre driven straight. Every
+    scan match would then start with a correlative search over up to ±1 rad, four times the
+    time for about the same map.)
+    """
+    from graph.config import OdometryNoise, WheelConfig  # pydantic only; kept off the poses replay's imports
 
     config = dict(config or {})
-    # The synthesised yaw rates carry the log's odometry heading error, not a gyro's:
-    # declare them as noisy as that unless the caller says otherwise
-    wheels = {"sigma_yaw_rate_rad_s": SYNTHETIC_YAW_RATE_SIGMA, **(config.get("wheels") or {})}
+    alpha1 = OdometryNoise.model_validate(config.get("odometry_noise") or {}).alpha1
+    wheels = {"sigma_wheel_frac": math.sqrt(2.0) * alpha1, "sigma_yaw_rate_rad_s": SYNTHETIC_YAW_RATE_SIGMA,
+              **(config.get("wheels") or {})}
     config["wheels"] = WheelConfig.model_validate(wheels).model_dump(mode="json")
     return config
 

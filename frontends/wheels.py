@@ -13,8 +13,14 @@ Outputs are the robot's cumulative pose in its odom frame, ``odom2base``
 
 Noise model, per step of duration dt between wheel stamps:
 
-* each wheel's distance d_w has sigma = sigma_wheel_frac * |d_w| + sigma_wheel_floor_m,
-  the two wheels independent;
+* each wheel's distance d_w has variance sigma_wheel_frac² * |d_w| * 1 m + sigma_wheel_floor_m²,
+  the two wheels independent: a random walk in distance (Chong & Kleeman's model), so after
+  one metre a wheel's sigma is sigma_wheel_frac of it, and a drive's covariance is the same
+  whatever the encoders' message rate. (A sigma proportional to each step's own distance
+  would shrink the covariance of a metre as 1/sqrt(rate): at 40 Hz a metre driven in three
+  seconds would claim 0.5 % where the wheels err by 5 %.) Systematic error -- a wheel
+  diameter off, a track width off -- is what the pipeline's odometry calibration learns;
+* sideways slip has variance sigma_slip_frac² * |d| * 1 m, the same random walk;
 * the IMU heading change is the integral of a yaw rate with white noise of
   density sigma_yaw_rate_rad_s (rad/s/sqrt(Hz)), so var(dθ) = sigma_yaw_rate² * dt,
   independent of the wheels (gyro bias is not modelled).
@@ -42,6 +48,7 @@ import numpy as np
 from frontends.errors import FrontendError
 from frontends.pose2d import wrap_angle
 
+REFERENCE_LENGTH_M = 1.0   # the sigma fractions are a wheel's sigma after this distance
 MAX_IMU_SAMPLES = 20_000   # IMU samples kept while no wheel step needs them (about 200 s at 100 Hz)
 
 
@@ -235,8 +242,8 @@ class WheelImuOdometry:
         """Advance pose and covariance by one step (seed 002 §3.2 with first-order propagation)."""
         dl, dr, b = step.left_m, step.right_m, self.track_width_m
         distance = 0.5 * (dl + dr)
-        var_l = (self.sigma_wheel_frac * abs(dl) + self.sigma_wheel_floor_m) ** 2
-        var_r = (self.sigma_wheel_frac * abs(dr) + self.sigma_wheel_floor_m) ** 2
+        var_l = self._random_walk(self.sigma_wheel_frac, dl)
+        var_r = self._random_walk(self.sigma_wheel_frac, dr)
         if dtheta_imu is not None:
             # d from the wheels, dθ from the gyro: independent inputs
             dtheta = dtheta_imu
@@ -253,10 +260,15 @@ class WheelImuOdometry:
         # Lateral slip: a differential drive cannot move sideways, real wheels on real floors do
         heading = self._pose[2] + 0.5 * dtheta
         side = np.array([-math.sin(heading), math.cos(heading), 0.0])
-        slip = (self.sigma_slip_frac * abs(distance) + self.sigma_wheel_floor_m) ** 2 * np.outer(side, side)
+        slip = self._random_walk(self.sigma_slip_frac, distance) * np.outer(side, side)
         cov = f_pose @ self._cov @ f_pose.T + f_input @ q_input @ f_input.T + slip
         self._cov = 0.5 * (cov + cov.T)
         self._phi = f_pose @ self._phi
+
+    def _random_walk(self, sigma_frac: float, distance_m: float) -> float:
+        """Variance of one step's distance error: sigma_frac of the distance after one metre, growing
+        with the distance, plus the per-message floor."""
+        return sigma_frac ** 2 * abs(distance_m) * REFERENCE_LENGTH_M + self.sigma_wheel_floor_m ** 2
 
     def _prune_imu(self) -> None:
         """Forget IMU samples no future step can need (one before the next step's start stays)."""

@@ -45,10 +45,13 @@ class WheelConfig(_Strict):
     wheel_diameter_m: float = Field(0.2, gt=0)
     ticks_per_revolution: float = Field(1024.0, gt=0)
     track_width_m: float = Field(0.5, gt=0, description="distance between the wheels' contact points")
-    sigma_wheel_frac: float = Field(0.05, ge=0, description="per-wheel distance noise, fraction of distance")
+    sigma_wheel_frac: float = Field(
+        0.05, ge=0, description="per-wheel distance noise: its sigma after 1 m, as a fraction of it; the variance grows "
+                                "with the distance (a random walk), whatever the message rate")
     sigma_wheel_floor_m: float = Field(0.0005, ge=0, description="per-wheel distance noise floor per message")
     sigma_yaw_rate_rad_s: float = Field(0.005, ge=0, description="IMU yaw-rate white noise")
-    sigma_slip_frac: float = Field(0.1, ge=0, description="sideways slip, fraction of distance (not in the ideal model)")
+    sigma_slip_frac: float = Field(
+        0.1, ge=0, description="sideways slip (not in the ideal model): its sigma after 1 m, as a fraction, a random walk")
     use_imu_yaw: bool = Field(True, description="take heading change from the IMU when its stream covers the interval")
 
 

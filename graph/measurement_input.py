@@ -9,8 +9,9 @@ given, runs after every drain (the mapping pipeline places camera spots there).
 """
 from __future__ import annotations
 
+import heapq
 from collections import deque
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -21,6 +22,15 @@ from graph.config import WheelConfig
 from graph.errors import OutOfOrder
 
 ScanProcessor = Callable[[LaserScan, np.ndarray, "PoseUncertainty | None"], None]
+
+
+def raw_odometry_in_order(imu: Iterable[dict], wheels: Iterable[dict]) -> list[tuple[str, dict]]:
+    """Wire ``imu`` and ``wheels`` messages, each stream in stamp order, merged into one: ("imu" |
+    "wheels", message) by stamp, the IMU first on a tie (so a wheel step ending at that stamp is
+    already covered by the gyro)."""
+    tagged_imu = ((m["stamp"], 0, "imu", m) for m in imu)
+    tagged_wheels = ((m["stamp"], 1, "wheels", m) for m in wheels)
+    return [(kind, m) for _, _, kind, m in heapq.merge(tagged_imu, tagged_wheels, key=lambda item: item[:2])]
 
 
 class MeasurementInput:

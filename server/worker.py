@@ -26,7 +26,6 @@ longer for the interpreter (measured with ``cairn bench load``: see docs/operati
 from __future__ import annotations
 
 import contextlib
-import heapq
 import logging
 import threading
 import time
@@ -39,6 +38,7 @@ import numpy as np
 
 from frontends.scan import LaserScan
 from graph.config import SessionConfig
+from graph.measurement_input import raw_odometry_in_order
 from graph.snapshot import Snapshot
 from server.logs import session_id_var
 from server.metrics import Metrics
@@ -320,8 +320,7 @@ class SessionWorker:
     def _apply(self, pipeline, batch: BatchRecord) -> None:
         """Hand one stored batch to the pipeline: its odometry first, then its scans, then its spots.
 
-        Raw wheel and IMU messages are merged by stamp (IMU first on a tie, so a
-        wheel step ending at that stamp is already covered by the gyro).
+        Raw wheel and IMU messages are merged by stamp (graph.measurement_input.raw_odometry_in_order).
         """
         for chunk in _turns(batch.payload.get("odometry", []), TURN_MESSAGES):
             with self._slots:
@@ -330,12 +329,11 @@ class SessionWorker:
                     cov = covariance_matrix(odo["covariance"]) if odo.get("covariance") is not None else None
                     self._guard(pipeline.add_odometry, odo["stamp"], np.array([odo["x"], odo["y"], odo["theta"]]),
                                 cov)
-        imu = ((m["stamp"], 0, m) for m in batch.payload.get("imu", []))
-        wheels = ((m["stamp"], 1, m) for m in batch.payload.get("wheels", []))
-        for chunk in _turns(list(heapq.merge(imu, wheels, key=lambda item: item[:2])), TURN_MESSAGES):
+        raw = raw_odometry_in_order(batch.payload.get("imu", []), batch.payload.get("wheels", []))
+        for chunk in _turns(raw, TURN_MESSAGES):
             with self._slots:
-                for _, kind, m in chunk:
-                    if kind == 0:
+                for kind, m in chunk:
+                    if kind == "imu":
                         self._imu_processed += 1
                         self._guard(pipeline.add_imu, m["stamp"], m["yaw_rate"])
                     else:

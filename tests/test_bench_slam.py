@@ -15,7 +15,7 @@ import pytest
 
 from clients.bench_slam import (PERTURBATION, BenchCase, consistency_rows, evaluate_scorer, floor_rows,
                                 format_consistency_rows, format_floor_rows, format_sensitivity, format_summary, load_log,
-                                perturbed, referee_scorer, replay_in_process, report_dict, run_bench,
+                                make_noisy_case, perturbed, referee_scorer, replay_in_process, report_dict, run_bench,
                                 sensitivity, summarise, table_header, table_row)
 from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
 from clients.cli import main
@@ -165,6 +165,31 @@ def test_replay_through_a_running_server(live_server, tmp_path):
     assert result.scores["ate_rmse"] < 0.25 * evaluate_scorer(case.ref_path, odometry_path)["ate_rmse"]
     # the split comes from the server's pipeline status
     assert result.split_s["scan_matching"] > 0 and result.split_s["other"] >= 0
+
+
+def test_a_wheels_replay_in_process_maps_as_the_poses_replay(tmp_path):
+    # The log's odometry as the synthesised ticks and yaw rates a wheels replay posts, fed as the
+    # server applies them: a map as good as from the poses, the session declaring the wheels' noise
+    case, odometry_path = sim_case(tmp_path, seed=6, n_scans=80)
+    (poses,) = run_bench([case], tmp_path / "poses", evaluate_scorer)
+    (wheels,) = run_bench([case], tmp_path / "wheels", evaluate_scorer, odometry_source="wheels")
+    odometry = evaluate_scorer(case.ref_path, odometry_path)["ate_rmse"]
+    assert wheels.scans == 80 and wheels.scores["coverage"] == 1.0
+    assert wheels.scores["ate_rmse"] < min(0.25 * odometry, 1.5 * poses.scores["ate_rmse"] + 0.01), \
+        (wheels.scores, poses.scores, odometry)
+
+
+@pytest.mark.skipif(not (SHARED / "bench" / "score.py").is_file(), reason=f"no shared folder at {SHARED}")
+def test_the_wheel_path_on_intel_maps_as_the_poses_do(tmp_path):
+    # Ticks at 40 Hz once claimed a metre's drive to 0.5 % (the wheel noise counted per message):
+    # matches that disagreed with the odometry by more were refused, and the map was worse
+    case = make_noisy_case(SHARED, "intel", "medium", 1, tmp_path)
+    (poses,) = run_bench([case], tmp_path / "poses", referee_scorer(SHARED), max_scans=200)
+    (wheels,) = run_bench([case], tmp_path / "wheels", referee_scorer(SHARED), max_scans=200,
+                          odometry_source="wheels")
+    print(f"first 200 scans of intel medium seed 1: ate {poses.scores['ate_rmse']:.4f} m from the poses, "
+          f"{wheels.scores['ate_rmse']:.4f} m from the wheels")
+    assert wheels.scores["ate_rmse"] < 1.3 * poses.scores["ate_rmse"], (wheels.scores, poses.scores)
 
 
 def test_missing_shared_folder_is_a_clear_error(tmp_path, capsys):

@@ -148,9 +148,10 @@ def test_covariance_matches_monte_carlo():
     step_l, step_r = np.diff(wheels[:, 1]) * METRES_PER_TICK, np.diff(wheels[:, 2]) * METRES_PER_TICK
     dt = np.diff(wheels[:, 0])
     for _ in range(400):
-        # Noisy inputs drawn from the documented model, integrated with the same exact steps
-        dl = step_l + rng.normal(0, 0.02 * np.abs(step_l) + 0.0005)
-        dr = step_r + rng.normal(0, 0.02 * np.abs(step_r) + 0.0005)
+        # Noisy inputs drawn from the documented model (a random walk in each wheel's distance),
+        # integrated with the same exact steps
+        dl = step_l + rng.normal(0, np.sqrt(0.02 ** 2 * np.abs(step_l) + 0.0005 ** 2))
+        dr = step_r + rng.normal(0, np.sqrt(0.02 ** 2 * np.abs(step_r) + 0.0005 ** 2))
         dth = 0.3 * dt + rng.normal(0, 0.01 * np.sqrt(dt))
         pose = np.zeros(3)
         for a, b, th in zip(dl, dr, dth):
@@ -158,6 +159,22 @@ def test_covariance_matches_monte_carlo():
         ends.append(pose)
     sampled = np.cov(np.array(ends).T)
     np.testing.assert_allclose(np.sqrt(np.diag(sampled)), np.sqrt(np.diag(predicted)), rtol=0.15)
+
+
+@pytest.mark.parametrize("use_imu", [False, True])
+def test_a_drive_is_as_uncertain_whatever_the_encoders_message_rate(use_imu):
+    # Two metres in four seconds, reported at 10, 40 or 200 Hz: the same covariance, and each
+    # wheel's sigma after a metre is sigma_wheel_frac of it. (With a sigma proportional to each
+    # message's own distance, 200 Hz would claim the wheels sqrt(20) times better than 10 Hz.)
+    covariances = []
+    for hz in (10.0, 40.0, 200.0):
+        wheels, imu = constant_motion(0.5, 0.0, 4.0, wheel_hz=hz)
+        model = odometry(sigma_wheel_frac=0.05, sigma_wheel_floor_m=0.0, use_imu_yaw=use_imu)
+        covariances.append(feed(model, wheels, imu if use_imu else ())[-1].covariance)
+    for cov in covariances[1:]:
+        np.testing.assert_allclose(np.sqrt(np.diag(cov)), np.sqrt(np.diag(covariances[0])), rtol=0.02)
+    # along the track the mean of two wheels, each with variance 0.05^2 * 2 m * 1 m: sigma 0.05 m
+    assert math.sqrt(covariances[0][0, 0]) == pytest.approx(0.05, rel=1e-6)
 
 
 # -- synchronisation ------------------------------------------------------------
