@@ -18,7 +18,7 @@ Noise model, per step of duration dt between wheel stamps:
   one metre a wheel's sigma is sigma_wheel_frac of it, and a drive's covariance is the same
   whatever the encoders' message rate. (A sigma proportional to each step's own distance
   would shrink the covariance of a metre as 1/sqrt(rate): at 40 Hz a metre driven in three
-  seconds would claim 0.5 % where the wheels err by 5 %.) Systematic error -- a wheel
+  seconds would claim 0.7 % where the wheels err by 5 %.) Systematic error -- a wheel
   diameter off, a track width off -- is what the pipeline's odometry calibration learns;
 * sideways slip has variance sigma_slip_frac² * |d| * 1 m, the same random walk;
 * the IMU heading change is the integral of a yaw rate with white noise of
