@@ -9,11 +9,15 @@ best few (theta, x, y) cells, the fine grid refines them.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt, maximum_filter
+from numba import njit
+from scipy.ndimage import maximum_filter
 
+# The likelihood is cut to 0 beyond this many sigmas (exp(-0.5 * 4.5**2) = 4e-5)
+TRUNCATION_SIGMAS = 4.5
 
 
 @dataclass(frozen=True)
@@ -34,17 +38,40 @@ class LikelihoodGrid:
 
 def build_likelihood_grid(points: np.ndarray, resolution_m: float = 0.05, sigma_m: float = 0.1,
                           margin_m: float = 2.0) -> LikelihoodGrid:
-    """Likelihood field of reference points (m, 2), m."""
+    """Likelihood field of reference points (m, 2), m: each cell holds exp(-d² / 2σ²) of its
+    distance d to the nearest cell holding a point (0 beyond TRUNCATION_SIGMAS σ, and on the border)."""
     lo = points.min(axis=0) - margin_m
     hi = points.max(axis=0) + margin_m
     shape = np.ceil((hi - lo) / resolution_m).astype(int) + 1
-    occ = np.ones((shape[1], shape[0]), dtype=bool)
-    cells = np.floor((points - lo) / resolution_m).astype(int)
-    occ[cells[:, 1], cells[:, 0]] = False
-    dist_m = distance_transform_edt(occ) * resolution_m
-    values = np.exp(-0.5 * (dist_m / sigma_m) ** 2).astype(np.float32)
+    values = np.zeros((shape[1], shape[0]), dtype=np.float32)
+    cells = np.floor((points - lo) / resolution_m).astype(np.int64)
+    reach = int(math.ceil(TRUNCATION_SIGMAS * sigma_m / resolution_m))
+    offsets = np.arange(-reach, reach + 1)
+    d2 = (offsets[:, None] ** 2 + offsets[None, :] ** 2) * resolution_m ** 2
+    kernel = np.exp(-0.5 * d2 / sigma_m ** 2).astype(np.float32)
+    kernel[d2 > (TRUNCATION_SIGMAS * sigma_m) ** 2] = 0.0
+    _stamp_max(values, np.unique(cells[:, 1] * shape[0] + cells[:, 0]), shape[0], kernel)
     values[0, :] = values[-1, :] = values[:, 0] = values[:, -1] = 0.0
     return LikelihoodGrid(values, lo, resolution_m)
+
+
+@njit(cache=True, nogil=True)
+def _stamp_max(values, flat_cells, width, kernel):
+    """values[cell + offset] = max(values[...], kernel[offset]) around each occupied cell."""
+    h, w = values.shape
+    reach = kernel.shape[0] // 2
+    for c in flat_cells:
+        cy, cx = c // width, c % width
+        for dy in range(-reach, reach + 1):
+            y = cy + dy
+            if y < 0 or y >= h:
+                continue
+            for dx in range(-reach, reach + 1):
+                x = cx + dx
+                if 0 <= x < w:
+                    v = kernel[dy + reach, dx + reach]
+                    if v > values[y, x]:
+                        values[y, x] = v
 
 
 @dataclass(frozen=True)
@@ -127,8 +154,10 @@ def _cells(source: np.ndarray, thetas: np.ndarray, t: np.ndarray, grid: Likeliho
     c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
     px = c * source[:, 0] - s * source[:, 1] + t[0]
     py = s * source[:, 0] + c * source[:, 1] + t[1]
-    cx = np.floor((px - grid.origin_xy[0]) / grid.resolution_m).astype(np.int32)
-    cy = np.floor((py - grid.origin_xy[1]) / grid.resolution_m).astype(np.int32)
+    # clipped far outside the grid: such a cell scores 0 under every offset either way
+    limit = 4.0 * max(grid.values.shape) + 1e6
+    cx = np.floor(np.clip((px - grid.origin_xy[0]) / grid.resolution_m, -limit, limit)).astype(np.int64)
+    cy = np.floor(np.clip((py - grid.origin_xy[1]) / grid.resolution_m, -limit, limit)).astype(np.int64)
     return cx, cy
 
 
@@ -136,23 +165,26 @@ def _window_scores(values: np.ndarray, cx: np.ndarray, cy: np.ndarray, dx: np.nd
     """Mean likelihood (R, K) of point cells (R, n) shifted by each offset; cells outside the grid count 0.
 
     dx, dy: offsets in cells, (K,) for every row or (R, K) one set per row.
-
-    The grid is embedded in a zero border as wide as the largest offset, twice: a point
-    further out than one offset can reach scores 0 under every offset, so its cell is
-    clamped into the border, and every shifted cell indexes the bordered grid directly.
     """
-    h, w = values.shape
-    reach = int(max(np.abs(dx).max(), np.abs(dy).max())) + 1
-    pad = 2 * reach
-    bordered = np.zeros((h + 2 * pad, w + 2 * pad), dtype=values.dtype)
-    bordered[pad:pad + h, pad:pad + w] = values
-    width = w + 2 * pad
-    base = (np.clip(cy, -reach, h - 1 + reach) + pad) * width + np.clip(cx, -reach, w - 1 + reach) + pad
-    shift = np.broadcast_to(np.asarray(dy) * width + np.asarray(dx), (cx.shape[0], np.shape(dx)[-1]))
-    shift = shift.astype(base.dtype)
-    flat = bordered.ravel()
-    # a row at a time: the (offsets, points) gather stays in cache, a third faster than all rows at once
-    out = np.empty(shift.shape, dtype=values.dtype)
-    for i in range(base.shape[0]):
-        out[i] = flat.take(base[i][None, :] + shift[i][:, None]).mean(axis=-1)
+    rows = cx.shape[0]
+    dx = np.ascontiguousarray(np.broadcast_to(dx, (rows, np.shape(dx)[-1])), dtype=np.int64)
+    dy = np.ascontiguousarray(np.broadcast_to(dy, dx.shape), dtype=np.int64)
+    out = np.empty(dx.shape, dtype=np.float32)
+    _scores_kernel(values, np.ascontiguousarray(cx, dtype=np.int64), np.ascontiguousarray(cy, dtype=np.int64),
+                   dx, dy, out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _scores_kernel(values, cx, cy, dx, dy, out):
+    h, w = values.shape
+    n = cx.shape[1]
+    for r in range(cx.shape[0]):
+        for k in range(dx.shape[1]):
+            ox, oy = dx[r, k], dy[r, k]
+            acc = 0.0
+            for p in range(n):
+                x, y = cx[r, p] + ox, cy[r, p] + oy
+                if 0 <= x < w and 0 <= y < h:
+                    acc += values[y, x]
+            out[r, k] = acc / n

@@ -2,20 +2,25 @@
 
 The matcher aligns *source* points (the new scan) to a *reference* point set
 (the previous scan or a local map) carrying normals. Both are 2D, in metres.
+The point-to-line loop runs compiled (numba): a scan match is a few hundred
+microseconds, so a session keeps up with a lidar's full rate.
 The estimated transform ``ref2src`` maps source points into the reference frame:
 ``p_ref = R(theta) q_src + t``.
 """
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from enum import Enum
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from frontends.errors import DegenerateMatch
+from frontends.point_grid import PointGrid, nearest
 from frontends.pose2d import rotation
 
 log = logging.getLogger(__name__)
@@ -28,12 +33,15 @@ class IcpMetric(str, Enum):
 
 @dataclass(frozen=True)
 class ReferenceCloud:
-    """Points (m, 2) with unit normals (m, 2), a kd-tree over them, and a normal-quality mask."""
+    """Points (m, 2) with unit normals (m, 2), a normal-quality mask, and a grid for nearest-neighbour search."""
 
     points: np.ndarray
     normals: np.ndarray
     planar: np.ndarray   # (m,) bool: the neighbourhood is line-like, the normal is trustworthy
-    tree: cKDTree
+    grid: PointGrid = field(init=False, repr=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "grid", PointGrid.build(self.points))
 
     @property
     def size(self) -> int:
@@ -61,7 +69,7 @@ def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float
     m = points.shape[0]
     k = min(neighbours, m)
     if k < 3:
-        return ReferenceCloud(points, np.zeros_like(points), np.zeros(m, bool), tree)
+        return ReferenceCloud(points, np.zeros_like(points), np.zeros(m, bool))
     radius = np.maximum(max_radius_m, radius_per_range * np.hypot(points[:, 0], points[:, 1]))
     dist, idx = tree.query(points, k=k, distance_upper_bound=float(radius.max()))
     valid = dist <= radius[:, None]
@@ -82,13 +90,13 @@ def build_reference(points: np.ndarray, neighbours: int = 6, max_radius_m: float
     normals = np.column_stack([-np.sin(phi), np.cos(phi)])
     # line-like when the spread across is small against the spread along
     planar = (count >= 3) & (lam_min <= 0.1 * np.maximum(lam_max, 1e-12))
-    return ReferenceCloud(points, normals, planar, tree)
+    return ReferenceCloud(points, normals, planar)
 
 
 def reference_from_oriented(points: np.ndarray, normals: np.ndarray, planar: np.ndarray) -> ReferenceCloud:
     """Reference cloud from points (m, 2) whose normals (m, 2) and line mask (m,) are already known."""
     points = np.ascontiguousarray(points, dtype=float)
-    return ReferenceCloud(points, np.ascontiguousarray(normals, dtype=float), np.asarray(planar, bool), cKDTree(points))
+    return ReferenceCloud(points, np.ascontiguousarray(normals, dtype=float), np.ascontiguousarray(planar, bool))
 
 
 @dataclass(frozen=True)
@@ -132,14 +140,23 @@ def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: 
     """Align source points (n, 2) to the reference cloud starting from ``initial_guess`` (3,).
 
     Gauss-Newton on robust (Huber) point-to-line or point-to-point residuals,
-    with nearest-neighbour association through the reference kd-tree.
+    with nearest-neighbour association through the reference's point grid.
     Raises DegenerateMatch when fewer than ``params.min_inliers`` pairs remain.
     """
     source = np.ascontiguousarray(source, dtype=float)
     x = np.array(initial_guess, dtype=float)
-    point_to_line = params.metric is IcpMetric.point_to_line
-    # a kd-tree miss returns index == size: give it a sentinel "not usable" slot
-    usable = np.append(reference.planar if point_to_line else np.ones(reference.size, bool), False)
+    if params.metric is IcpMetric.point_to_line:
+        g = reference.grid
+        status, count, it, converged = _icp_point_to_line(
+            source, g.points, reference.lines, reference.planar, g.origin[0], g.origin[1], g.cell_m, g.width,
+            g.height, g.starts, g.order, x, params.max_iterations, params.max_correspondence_m,
+            params.min_correspondence_m, params.huber_m, params.tolerance_m, params.tolerance_rad, params.min_inliers)
+        if status == _TOO_FEW:
+            raise DegenerateMatch(f"only {count} correspondences within "
+                                  f"{_gate_schedule(params, it - 1):.2f} m")
+        if status == _SINGULAR:
+            raise DegenerateMatch("singular normal equations")
+        return _finish_point_to_line(source, reference, x, params, it, converged)
     converged = False
     it = 0
     for it in range(1, params.max_iterations + 1):
@@ -147,16 +164,13 @@ def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: 
         # Associate
         c, s = np.cos(x[2]), np.sin(x[2])
         q = source @ np.array([[c, s], [-s, c]]) + x[:2]
-        _, idx = reference.tree.query(q, k=1, distance_upper_bound=gate)
-        ok = usable[idx]
+        _, idx = reference.grid.query(q, gate)
+        ok = idx >= 0
         n_ok = int(np.count_nonzero(ok))
         if n_ok < params.min_inliers:
             raise DegenerateMatch(f"only {n_ok} correspondences within {gate:.2f} m")
         # Linearise
-        if point_to_line:
-            J, r = _line_residuals(q[ok], reference.lines[idx[ok]], x)
-        else:
-            J, r = _residuals(source[ok], q[ok], reference, idx[ok], x[2], params.metric)
+        J, r = _point_residuals(q[ok], reference.points[idx[ok]], source[ok], x[2])
         w = _huber_weights(r, params.huber_m)
         # Solve the weighted normal equations
         Jw = J * w[:, None]
@@ -167,48 +181,164 @@ def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: 
                 and step[0] * step[0] + step[1] * step[1] < params.tolerance_m ** 2):
             converged = True
             break
-    return _finish(source, reference, x, params, it, converged)
+    return _finish_point_to_point(source, reference, x, params, it, converged)
 
 
-def _residuals(src, q, reference, tgt_idx, theta, metric):
-    """Residuals and their Jacobians w.r.t. (tx, ty, theta)."""
+_OK, _TOO_FEW, _SINGULAR = 0, 1, 2
+
+
+@njit(cache=True, nogil=True)
+def _icp_point_to_line(src, points, lines, usable, ox, oy, cell_m, width, height, starts, order, x,
+                       max_iterations, max_corr, min_corr, huber_m, tol_m, tol_rad, min_inliers):
+    """Point-to-line Gauss-Newton from ``x`` (updated in place): per iteration associate every source
+    point with its nearest line-like reference point within the shrinking gate, Huber-weight the
+    residuals, solve the 3x3 normal equations. Returns (status, pairs, iterations, converged)."""
+    n = src.shape[0]
+    it = 0
+    for it in range(1, max_iterations + 1):
+        frac = min(1.0, (it - 1) / 8.0)
+        gate = max_corr * (min_corr / max_corr) ** frac
+        c, s = math.cos(x[2]), math.sin(x[2])
+        h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
+        pairs = 0
+        for i in range(n):
+            qx = c * src[i, 0] - s * src[i, 1] + x[0]
+            qy = s * src[i, 0] + c * src[i, 1] + x[1]
+            j, _ = nearest(qx, qy, points, ox, oy, cell_m, width, height, starts, order, gate)
+            if j < 0 or not usable[j]:
+                continue
+            nx, ny = lines[j, 0], lines[j, 1]
+            r = nx * qx + ny * qy - lines[j, 2]
+            j2 = ny * (qx - x[0]) - nx * (qy - x[1])
+            w = min(1.0, huber_m / max(abs(r), 1e-12))
+            h00 += w * nx * nx
+            h01 += w * nx * ny
+            h02 += w * nx * j2
+            h11 += w * ny * ny
+            h12 += w * ny * j2
+            h22 += w * j2 * j2
+            g0 += w * nx * r
+            g1 += w * ny * r
+            g2 += w * j2 * r
+            pairs += 1
+        if pairs < min_inliers:
+            return _TOO_FEW, pairs, it, False
+        # Cofactor solve of the symmetric 3x3 system (a general solver costs more than the sums)
+        a, b, cc, d, e, f = h00 + 1e-9, h01, h02, h11 + 1e-9, h12, h22 + 1e-9
+        ca, cb, c3 = d * f - e * e, cc * e - b * f, b * e - cc * d
+        det = a * ca + b * cb + cc * c3
+        if not (det > 0.0) or not math.isfinite(det):
+            return _SINGULAR, pairs, it, False
+        cd, ce, cf = a * f - cc * cc, b * cc - a * e, a * d - b * b
+        s0 = -(ca * g0 + cb * g1 + c3 * g2) / det
+        s1 = -(cb * g0 + cd * g1 + ce * g2) / det
+        s2 = -(c3 * g0 + ce * g1 + cf * g2) / det
+        x[0] += s0
+        x[1] += s1
+        x[2] = (x[2] + s2 + math.pi) % (2.0 * math.pi) - math.pi
+        if gate <= min_corr * 1.0001 and abs(s2) < tol_rad and s0 * s0 + s1 * s1 < tol_m * tol_m:
+            return _OK, pairs, it, True
+    return _OK, 0, it, False
+
+
+@njit(cache=True, nogil=True)
+def _final_point_to_line(src, points, lines, planar, ox, oy, cell_m, width, height, starts, order, x, gate,
+                         jtj, ata):
+    """Pairs at the tightest gate: fills J^T J (3, 3) and A^T A (3, 3) of Censi's closed form (see
+    :func:`censi_information`), returns (pairs, sum of squared residuals)."""
+    c, s = math.cos(x[2]), math.sin(x[2])
+    pairs = 0
+    sq = 0.0
+    for i in range(src.shape[0]):
+        sx, sy = src[i, 0], src[i, 1]
+        qx = c * sx - s * sy + x[0]
+        qy = s * sx + c * sy + x[1]
+        j, _ = nearest(qx, qy, points, ox, oy, cell_m, width, height, starts, order, gate)
+        if j < 0 or not planar[j]:
+            continue
+        nx, ny = lines[j, 0], lines[j, 1]
+        r = nx * qx + ny * qy - lines[j, 2]
+        jac = (nx, ny, ny * (qx - x[0]) - nx * (qy - x[1]))
+        # sensitivity to the source range (along the beam) and to the reference point (along n)
+        norm = max(math.sqrt(sx * sx + sy * sy), 1e-9)
+        along = nx * (c * sx - s * sy) / norm + ny * (s * sx + c * sy) / norm
+        a2 = along * along + 1.0
+        for u in range(3):
+            for v in range(3):
+                jtj[u, v] += jac[u] * jac[v]
+                ata[u, v] += a2 * jac[u] * jac[v]
+        sq += r * r
+        pairs += 1
+    return pairs, sq
+
+
+def _finish_point_to_line(source, reference, x, params, iterations, converged) -> IcpResult:
+    """Final association at the tightest gate; quality figures and Censi covariance."""
+    g = reference.grid
+    jtj, ata = np.zeros((3, 3)), np.zeros((3, 3))
+    n_in, sq = _final_point_to_line(source, g.points, reference.lines, reference.planar, g.origin[0], g.origin[1],
+                                    g.cell_m, g.width, g.height, g.starts, g.order, x,
+                                    params.min_correspondence_m, jtj, ata)
+    if n_in < params.min_inliers:
+        raise DegenerateMatch(f"only {n_in} inliers after convergence")
+    info, cov = np.empty((3, 3)), np.empty((3, 3))
+    degenerate = _censi_kernel(jtj, ata, params.range_sigma_m, params.min_support, params.degenerate_ratio, info, cov)
+    return IcpResult(pose=x.copy(), covariance=cov, information=info,
+                     rmse_m=math.sqrt(sq / n_in), quality=sq / n_in, inlier_ratio=n_in / max(1, source.shape[0]),
+                     inliers=n_in, iterations=iterations, converged=converged, degenerate=degenerate)
+
+
+@njit(cache=True, nogil=True)
+def _safe_inverse_kernel(m, out):
+    """``_safe_inverse`` compiled: out = m^-1 with near-null directions given a huge variance."""
+    evals, evecs = np.linalg.eigh(0.5 * (m + m.T))
+    floor = max(evals[-1], 1e-12) * 1e-9
+    inv = 1.0 / np.maximum(evals, floor)
+    out[:, :] = (evecs * inv) @ evecs.T
+
+
+@njit(cache=True, nogil=True)
+def _censi_kernel(jtj, ata, range_sigma_m, min_support, degenerate_ratio, info, cov):
+    """``_censi_from_sums`` for point-to-line, compiled: fills information and covariance (3, 3),
+    returns whether H has a near-null direction."""
+    H = 2.0 * jtj
+    minv = np.empty((3, 3))
+    _safe_inverse_kernel(4.0 * range_sigma_m ** 2 * ata, minv)
+    full = H @ minv @ H
+    full = 0.5 * (full + full.T)
+    if min_support > 0:
+        evals, evecs = np.linalg.eigh(0.5 * (jtj[:2, :2] + jtj[:2, :2].T))
+        t = np.eye(3)
+        for a in range(2):
+            for b in range(2):
+                acc = 0.0
+                for k in range(2):
+                    f = math.sqrt(min(max(evals[k] / min_support, 0.0), 1.0))
+                    acc += evecs[a, k] * f * evecs[b, k]
+                t[a, b] = acc
+        full = t @ full @ t
+    info[:, :] = full
+    _safe_inverse_kernel(full, cov)
+    h_evals = np.linalg.eigvalsh(H)
+    return h_evals[0] <= degenerate_ratio * max(h_evals[-1], 1e-12)
+
+
+def _point_residuals(q, p, src, theta):
+    """Point-to-point residuals (two rows per pair, stacked) and their Jacobians w.r.t. (tx, ty, theta)."""
     c, s = np.cos(theta), np.sin(theta)
     sx, sy = src[:, 0], src[:, 1]
-    dqx, dqy = -s * sx - c * sy, c * sx - s * sy          # dR/dθ q
-    p = reference.points[tgt_idx]
-    if metric is IcpMetric.point_to_line:
-        n = reference.normals[tgt_idx]
-        nx, ny = n[:, 0], n[:, 1]
-        r = nx * (q[:, 0] - p[:, 0]) + ny * (q[:, 1] - p[:, 1])
-        J = np.empty((src.shape[0], 3))
-        J[:, 0], J[:, 1], J[:, 2] = nx, ny, nx * dqx + ny * dqy
-        return J, r
-    dq = np.column_stack([dqx, dqy])
-    diff = q - p
-    # point-to-point: two residual rows per pair, stacked
-    r = diff.reshape(-1)
+    r = (q - p).reshape(-1)
     J = np.zeros((src.shape[0] * 2, 3))
     J[0::2, 0] = 1.0
     J[1::2, 1] = 1.0
-    J[0::2, 2] = dq[:, 0]
-    J[1::2, 2] = dq[:, 1]
+    J[0::2, 2] = -s * sx - c * sy          # dR/dθ q
+    J[1::2, 2] = c * sx - s * sy
     return J, r
 
 
-def _line_residuals(q, lines, x):
-    """Point-to-line residuals of transformed source points q (n, 2) against their lines (n, 3), and
-    the Jacobians w.r.t. (tx, ty, theta): dq/dθ is q − t turned by 90°."""
-    nx, ny = lines[:, 0], lines[:, 1]
-    qx, qy = q[:, 0], q[:, 1]
-    J = np.empty((q.shape[0], 3))
-    J[:, 0], J[:, 1] = nx, ny
-    J[:, 2] = ny * (qx - x[0]) - nx * (qy - x[1])
-    return J, nx * qx + ny * qy - lines[:, 2]
-
-
 def _solve_normal_equations(H: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Solution of the symmetric 3x3 system H s = g by cofactors (a general solver's overhead is
-    most of an ICP iteration); DegenerateMatch when H is not positive definite."""
+    """Solution of the symmetric 3x3 system H s = g by cofactors; DegenerateMatch when H is not
+    positive definite."""
     (a, b, c), (_, d, e), (_, _, f) = H.tolist()
     a, d, f = a + 1e-9, d + 1e-9, f + 1e-9
     g0, g1, g2 = g.tolist()
@@ -225,36 +355,23 @@ def _huber_weights(r: np.ndarray, k: float) -> np.ndarray:
     return np.minimum(1.0, k / np.maximum(np.abs(r), 1e-12))
 
 
-def _finish(source, reference, x, params, iterations, converged) -> IcpResult:
-    """Final association at the tightest gate; quality figures and Censi covariance."""
+def _finish_point_to_point(source, reference, x, params, iterations, converged) -> IcpResult:
+    """Final association at the tightest gate; quality figures and Censi covariance (point-to-point)."""
     R = rotation(x[2])
     q = source @ R.T + x[:2]
-    gate = params.min_correspondence_m
-    dist, idx = reference.tree.query(q, k=1, distance_upper_bound=gate)
-    ok = np.isfinite(dist)
-    if params.metric is IcpMetric.point_to_line:
-        ok &= reference.planar[np.minimum(idx, reference.size - 1)]
+    _, idx = reference.grid.query(q, params.min_correspondence_m)
+    ok = idx >= 0
     n_in = int(ok.sum())
     if n_in < params.min_inliers:
         raise DegenerateMatch(f"only {n_in} inliers after convergence")
-    src, tgt_idx = source[ok], idx[ok]
-    J, r = _residuals(src, q[ok], reference, tgt_idx, x[2], params.metric)
-    info, degenerate = censi_information(J, src, reference, tgt_idx, x[2], params)
-    cov = _safe_inverse(info)
-    per_pair = r.reshape(n_in, -1)
-    sq = (per_pair ** 2).sum(axis=1)
-    return IcpResult(
-        pose=x.copy(),
-        covariance=cov,
-        information=info,
-        rmse_m=float(np.sqrt(sq.mean())),
-        quality=float(sq.mean()),
-        inlier_ratio=n_in / max(1, source.shape[0]),
-        inliers=n_in,
-        iterations=iterations,
-        converged=converged,
-        degenerate=degenerate,
-    )
+    src = source[ok]
+    J, r = _point_residuals(q[ok], reference.points[idx[ok]], src, x[2])
+    info, degenerate = _censi_from_sums(J.T @ J, 2.0 * J.T @ J, params, point_to_line=False)
+    sq = (r.reshape(n_in, -1) ** 2).sum(axis=1)
+    return IcpResult(pose=x.copy(), covariance=_safe_inverse(info), information=info,
+                     rmse_m=float(np.sqrt(sq.mean())), quality=float(sq.mean()),
+                     inlier_ratio=n_in / max(1, source.shape[0]), inliers=n_in, iterations=iterations,
+                     converged=converged, degenerate=degenerate)
 
 
 def censi_information(J, src, reference, tgt_idx, theta, params: IcpParams):
@@ -266,29 +383,35 @@ def censi_information(J, src, reference, tgt_idx, theta, params: IcpParams):
     d2I/dXdz_i = 2 J_i^T dr_i/dz_i, so cov = H^-1 (4 sum a_i^2 s^2 J_i^T J_i) H^-1
     with a_i^2 the squared sensitivity of r_i to the two ranges involved.
     Returned as information H M^-1 H, which stays finite along a corridor.
+    J (k, 3) residual Jacobians of the pairs; src (k, 2) their source points; tgt_idx (k,) their
+    reference points. Returns (information, degenerate).
     """
-    sigma2 = params.range_sigma_m ** 2
-    R = rotation(theta)
-    u_src = src / np.maximum(np.linalg.norm(src, axis=1, keepdims=True), 1e-9)      # source beam directions
-    if params.metric is IcpMetric.point_to_line:
+    point_to_line = params.metric is IcpMetric.point_to_line
+    if point_to_line:
+        u_src = src / np.maximum(np.linalg.norm(src, axis=1, keepdims=True), 1e-9)   # source beam directions
         n = reference.normals[tgt_idx]
-        a2 = np.einsum("ij,ij->i", n, u_src @ R.T) ** 2 + 1.0  # source range + reference point noise along n
+        a2 = np.einsum("ij,ij->i", n, u_src @ rotation(theta).T) ** 2 + 1.0  # source range + reference point along n
         A = J * np.sqrt(a2)[:, None]
     else:
         A = J * np.sqrt(2.0)
-    H = 2.0 * J.T @ J
-    M = 4.0 * sigma2 * (A.T @ A)
-    Minv = _safe_inverse(M)
-    info = H @ Minv @ H
+    return _censi_from_sums(J.T @ J, A.T @ A, params, point_to_line)
+
+
+def _censi_from_sums(jtj: np.ndarray, ata: np.ndarray, params: IcpParams, point_to_line: bool = True):
+    """Censi's information H M^-1 H from H = 2 J^T J and M = 4 s^2 A^T A (see :func:`censi_information`),
+    limited by support (point-to-line); and whether H has a near-null direction."""
+    H = 2.0 * jtj
+    M = 4.0 * params.range_sigma_m ** 2 * ata
+    info = H @ _safe_inverse(M) @ H
     info = 0.5 * (info + info.T)
-    if params.min_support > 0 and params.metric is IcpMetric.point_to_line:
-        info = _limit_by_support(info, J, params.min_support)
+    if params.min_support > 0 and point_to_line:
+        info = _limit_by_support(info, jtj[:2, :2], params.min_support)
     evals = np.linalg.eigvalsh(H)
     degenerate = bool(evals[0] <= params.degenerate_ratio * max(evals[-1], 1e-12))
     return info, degenerate
 
 
-def _limit_by_support(info: np.ndarray, J: np.ndarray, min_support: float) -> np.ndarray:
+def _limit_by_support(info: np.ndarray, translation_jtj: np.ndarray, min_support: float) -> np.ndarray:
     """Scale down the information along translation directions few points support.
 
     For point-to-line rows the translational block of J^T J is sum n n^T, whose
@@ -297,7 +420,7 @@ def _limit_by_support(info: np.ndarray, J: np.ndarray, min_support: float) -> np
     one mis-association away from a wrong answer, which the independent-noise
     closed form cannot know: its information is scaled by support / min_support.
     """
-    evals, evecs = np.linalg.eigh(J[:, :2].T @ J[:, :2])
+    evals, evecs = np.linalg.eigh(translation_jtj)
     factors = np.sqrt(np.clip(evals / min_support, 0.0, 1.0))
     t = np.eye(3)
     t[:2, :2] = (evecs * factors) @ evecs.T

@@ -13,6 +13,8 @@ the normal from the frame's origin to the line. Steps (seed 001 ch. 4, seed 000 
 4. endpoints: the extreme points projected onto the fitted line (seed 001 §4.2.2);
 5. a (ρ, α) covariance propagated from the range noise (see :func:`line_covariance`);
 6. collinear neighbours merged and short pieces dropped.
+
+The steps run compiled (numba): a keyframe's segments cost tens of microseconds.
 """
 from __future__ import annotations
 
@@ -21,9 +23,9 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+from numba import njit
 
 from frontends.errors import FrontendError
-from frontends.pose2d import wrap_angle
 
 
 class LineFit(str, Enum):
@@ -103,66 +105,35 @@ def extract_segments(points: np.ndarray, ranges: np.ndarray, angle_increment: fl
     ranges  (n,) their ranges, m
     angle_increment  the scan's angular step, rad (the smallest step the gap test assumes)
     """
-    pts = np.asarray(points, float)
-    r = np.asarray(ranges, float)
+    pts = np.ascontiguousarray(points, dtype=float)
+    r = np.ascontiguousarray(ranges, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise FrontendError(f"points must be (n, 2), got shape {pts.shape}")
     if r.shape != (pts.shape[0],):
         raise FrontendError(f"ranges must be ({pts.shape[0]},) like points, got shape {r.shape}")
     if pts.shape[0] < params.min_points:
         return []
-    pieces: list[np.ndarray] = []
-    # Adaptive clustering, then IEPF splitting of each cluster
-    for cluster in _clusters(pts, r, abs(float(angle_increment)), params):
-        if cluster.size >= params.min_points:
-            pieces += _split(pts, cluster, _split_threshold(params), params.min_points)
-    pieces = [idx for idx in pieces if idx.size >= params.min_points]
-    # Fit each piece, then merge collinear neighbours
-    merged = _merge([(segment_from_points(pts[idx], params), idx) for idx in pieces], pts, params)
-    return [seg for seg, _ in merged
-            if seg.n_points >= params.min_points and seg.length_m >= params.min_length_m]
+    p = params
+    rows = _extract(pts, r, abs(float(angle_increment)), p.fit is LineFit.regression, p.range_sigma_m,
+                    p.cluster_min_gap_m, p.cluster_incidence_rad, _split_threshold(p), p.min_points, p.min_length_m,
+                    p.merge_rho_m, p.merge_alpha_rad, p.merge_gap_m)
+    return [LineSegment(float(row[0]), float(row[1]), row[2:6].reshape(2, 2).copy(), row[6:10].reshape(2, 2).copy(),
+                        int(row[10])) for row in rows]
 
 
 def fit_line(points: np.ndarray, fit: LineFit = LineFit.total_least_squares) -> tuple[float, float]:
     """(ρ m, α rad) of the line through points (n, 2), normal form with ρ ≥ 0."""
-    pts = np.asarray(points, float)
-    if pts.shape[0] < 2:
-        raise FrontendError(f"a line needs at least 2 points, got {pts.shape[0]}")
-    if fit is LineFit.regression:
-        return _fit_regression(pts)
-    # Orthogonal regression: the normal is the scatter matrix's minor eigenvector
-    # (called some fifty times per scan: one centring and one product, not numpy's mean and three dots)
-    cx, cy = pts.sum(axis=0) / pts.shape[0]
-    d = pts - (cx, cy)
-    (sxx, sxy), (_, syy) = (d.T @ d).tolist()
-    alpha = 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
-    return normalise_line(cx * math.cos(alpha) + cy * math.sin(alpha), alpha)
-
-
-def _fit_regression(pts: np.ndarray) -> tuple[float, float]:
-    # Regression sums, seed 001 eq. (4.1); spreads T1, T2 and T, eq. (4.2)
-    n = pts.shape[0]
-    sx, sy = pts[:, 0].sum(), pts[:, 1].sum()
-    sxx, syy, sxy = (pts[:, 0] ** 2).sum(), (pts[:, 1] ** 2).sum(), (pts[:, 0] * pts[:, 1]).sum()
-    t1, t2, t = sxx * n - sx ** 2, syy * n - sy ** 2, sxy * n - sx * sy
-    if t1 >= t2:
-        # y = m x + q, eq. (4.3): -m x + y = q, so ρ = q / sqrt(m² + 1) (eq. 4.6)
-        m = t / t1
-        q = (sy - m * sx) / n
-        norm = math.hypot(m, 1.0)
-        return normalise_line(q / norm, math.atan2(1.0 / norm, -m / norm))
-    # x = s y + t, eq. (4.4): x - s y = t, so ρ = t / sqrt(s² + 1)
-    s = t / t2
-    t0 = (sx - s * sy) / n
-    norm = math.hypot(s, 1.0)
-    return normalise_line(t0 / norm, math.atan2(-s / norm, 1.0 / norm))
+    pts = np.ascontiguousarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[0] < 2:
+        raise FrontendError(f"a line needs at least 2 points, got {pts.shape[0] if pts.ndim == 2 else pts.shape}")
+    rho, alpha = _fit(pts, fit is LineFit.regression)
+    return float(rho), float(alpha)
 
 
 def normalise_line(rho: float, alpha: float) -> tuple[float, float]:
     """The same line with ρ ≥ 0 and α wrapped to [-π, π)."""
-    if rho < 0.0:
-        rho, alpha = -rho, alpha + math.pi
-    return float(rho), float((alpha + math.pi) % (2.0 * math.pi) - math.pi)
+    rho, alpha = _normalise(float(rho), float(alpha))
+    return float(rho), float(alpha)
 
 
 def line_covariance(points: np.ndarray, rho: float, alpha: float, range_sigma_m: float) -> np.ndarray:
@@ -179,43 +150,20 @@ def line_covariance(points: np.ndarray, rho: float, alpha: float, range_sigma_m:
     With equal σ_i this is σ² (AᵀA)⁻¹: var α = σ² / Σ(s_i - s̄)², var ρ = σ² (1/n + s̄² / Σ(s_i - s̄)²).
     The regression fit shares this first-order covariance where its residual axis is near the normal.
     """
-    pts = np.asarray(points, float)
-    return _line_covariance(pts, _projections(pts, alpha), range_sigma_m)
-
-
-def _projections(pts: np.ndarray, alpha: float) -> np.ndarray:
-    """(n, 2): each point's n·p and t·p, n = (cos α, sin α), t = n turned +90°."""
-    c, sn = math.cos(alpha), math.sin(alpha)
-    return pts @ np.array([[c, -sn], [sn, c]])
-
-
-def _line_covariance(pts: np.ndarray, proj: np.ndarray, range_sigma_m: float) -> np.ndarray:
-    """line_covariance with the points' projections (``_projections``) already made."""
-    s = proj[:, 1]
-    var_e = range_sigma_m ** 2 * proj[:, 0] ** 2 / np.maximum(np.einsum("ij,ij->i", pts, pts), 1e-24)
-    # AᵀA and Σ σ_i² a_i a_iᵀ for rows a_i = (1, -s_i), summed directly
-    m, s1, s2 = float(s.size), float(s.sum()), float(s @ s)
-    v0, v1, v2 = float(var_e.sum()), float(var_e @ s), float(var_e @ (s * s))
-    det = m * s2 - s1 * s1
-    info_inv = (np.array([[s2, s1], [s1, m]]) / det if det > 1e-12 * max(m * s2, 1e-300)
-                else np.linalg.pinv(np.array([[m, -s1], [-s1, s2]])))
-    return info_inv @ np.array([[v0, -v1], [-v1, v2]]) @ info_inv
+    out = np.empty((2, 2))
+    _covariance(np.ascontiguousarray(points, dtype=float), float(alpha), float(range_sigma_m), out)
+    return out
 
 
 def segment_from_points(points: np.ndarray, params: ExtractionParams = ExtractionParams()) -> LineSegment:
     """A segment fitted to points (n, 2), sensor frame, m; endpoints are the extreme points projected."""
-    pts = np.asarray(points, float)
-    rho, alpha = fit_line(pts, params.fit)
-    proj = _projections(pts, alpha)
-    s = proj[:, 1]
-    # Start and end: the first and last point along the line, projected onto it (seed 001 §4.2.2)
-    lo, hi = int(s.argmin()), int(s.argmax())
-    c, sn = math.cos(alpha), math.sin(alpha)
-    ends = np.array([[rho * c - s[lo] * sn, rho * sn + s[lo] * c], [rho * c - s[hi] * sn, rho * sn + s[hi] * c]])
-    if lo > hi:   # keep beam order: the first beam's end first
-        ends = ends[::-1]
-    cov = _line_covariance(pts, proj, params.range_sigma_m)
-    return LineSegment(rho, alpha, ends, cov, int(pts.shape[0]))
+    pts = np.ascontiguousarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[0] < 2:
+        raise FrontendError(f"a line needs at least 2 points, got {pts.shape[0] if pts.ndim == 2 else pts.shape}")
+    row = np.empty(11)
+    _segment(pts, params.fit is LineFit.regression, params.range_sigma_m, row)
+    return LineSegment(float(row[0]), float(row[1]), row[2:6].reshape(2, 2).copy(), row[6:10].reshape(2, 2).copy(),
+                       int(row[10]))
 
 
 def transform_segment(seg: LineSegment, a2b, pose_cov: np.ndarray | None = None) -> LineSegment:
@@ -255,145 +203,10 @@ def line_pose_jacobian(rho: float, alpha: float, a2b) -> np.ndarray:
     return np.array([[ca, sa, -sa * x + ca * y], [0.0, 0.0, 1.0]])
 
 
-# Steps
+# Steps, compiled. A segment travels as a row: ρ, α, endpoints (4), covariance (4), points.
 
-def _clusters(pts: np.ndarray, r: np.ndarray, increment: float, params: ExtractionParams) -> list[np.ndarray]:
-    """Index runs of consecutive points, broken where the gap exceeds the adaptive threshold.
-
-    Missing returns between two points make their gap long, so they break the run; pieces of
-    one wall either side are joined again by the merge step.
-    """
-    if pts.shape[0] < 2:
-        return [np.arange(pts.shape[0])]
-    gaps = np.hypot(*np.diff(pts, axis=0).T)
-    lam = params.cluster_incidence_rad
-    step = min(max(increment, 1e-6), 0.5 * lam)
-    # Adaptive threshold, seed 001 §4.1.1: the beam-to-beam step along a wall at incidence λ
-    threshold = params.cluster_min_gap_m + np.minimum(r[:-1], r[1:]) * math.sin(step) / math.sin(lam - step)
-    cuts = np.flatnonzero(gaps > threshold) + 1
-    return np.split(np.arange(pts.shape[0]), cuts)
-
-
-def _split(pts: np.ndarray, idx: np.ndarray, split_m: float, min_points: int) -> list[np.ndarray]:
-    """IEPF: split at the point farthest from the first-last chord until every piece is straight."""
-    out, stack = [], [idx]
-    while stack:
-        cur = stack.pop()
-        if cur.size < 3:
-            out.append(cur)
-            continue
-        # Pieces of a cluster are runs of consecutive beams: a slice, not a gather
-        rel = pts[cur[0]:cur[-1] + 1] - pts[cur[0]]
-        cx, cy = rel[-1]
-        length = math.hypot(cx, cy)
-        if length < 1e-9:
-            dist = np.hypot(rel[:, 0], rel[:, 1])
-        else:
-            dist = np.abs(rel @ (cy / length, -cx / length))
-        j = int(dist.argmax())
-        if dist[j] <= split_m or j == 0 or j == cur.size - 1:
-            out.append(cur)
-            continue
-        # The corner point belongs to both halves (seed 000 §3.1: s1 = p0..pj, s2 = pj..pn)
-        stack += [cur[j:], cur[: j + 1]]
-    out.sort(key=lambda piece: int(piece[0]))
-    out = _refine_breaks(pts, out, min_points)
-    return [_trim_corner(pts, piece) if piece.size >= min_points else piece for piece in out]
-
-
-def _refine_breaks(pts: np.ndarray, pieces: list[np.ndarray], min_points: int) -> list[np.ndarray]:
-    """Move each split point to where the two neighbouring lines explain the points best.
-
-    IEPF's farthest point from a chord is near a corner, not always on it, and at an obtuse
-    corner the other wall's first points sit close to the line and bias the fit. Each pair
-    of pieces sharing a split point is refitted on its cores (the 25 % of points nearest the
-    split left out), and the break goes where the summed squared residuals are smallest.
-    """
-    out = list(pieces)
-    for i in range(len(out) - 1):
-        a, b = out[i], out[i + 1]
-        if a[-1] != b[0] or a.size < min_points or b.size < min_points:
-            continue
-        cut_a, cut_b = max(2, a.size // 4), max(2, b.size // 4)
-        line_a, line_b = fit_line(pts[a[:-cut_a]]), fit_line(pts[b[cut_b:]])
-        window = np.concatenate([a[-cut_a:], b[1:cut_b + 1]])
-        res_a = (pts[window] @ np.array([math.cos(line_a[1]), math.sin(line_a[1])]) - line_a[0]) ** 2
-        res_b = (pts[window] @ np.array([math.cos(line_b[1]), math.sin(line_b[1])]) - line_b[0]) ** 2
-        # cost[k]: window[:k] go to a, window[k:] to b
-        cost = np.concatenate([[0.0], np.cumsum(res_a)]) + np.concatenate([np.cumsum(res_b[::-1])[::-1], [0.0]])
-        k = int(cost.argmin())
-        out[i] = np.concatenate([a[:-cut_a], window[:k]])
-        out[i + 1] = np.concatenate([window[k:], b[cut_b + 1:]])
-    return out
-
-
-def _trim_corner(pts: np.ndarray, piece: np.ndarray) -> np.ndarray:
-    """Drop end points whose residual to the piece's own fit is an outlier (a corner's other wall)."""
-    for _ in range(3):
-        if piece.size < 4:
-            return piece
-        rho, alpha = fit_line(pts[piece])
-        res = np.abs(pts[piece] @ np.array([math.cos(alpha), math.sin(alpha)]) - rho)
-        spread = 3.0 * max(float(np.median(res)) * 1.4826, 1e-4)
-        keep_lo, keep_hi = 0, piece.size
-        while keep_lo < keep_hi - 2 and res[keep_lo] > spread:
-            keep_lo += 1
-        while keep_hi - 2 > keep_lo and res[keep_hi - 1] > spread:
-            keep_hi -= 1
-        if keep_lo == 0 and keep_hi == piece.size:
-            return piece
-        piece = piece[keep_lo:keep_hi]
-    return piece
-
-
-def _merge(items: list[tuple[LineSegment, np.ndarray]], pts: np.ndarray,
-           params: ExtractionParams) -> list[tuple[LineSegment, np.ndarray]]:
-    """Merge collinear segments (ρ, α within tolerance, gap along the line small) by refitting."""
-    items = list(items)
-    merged = True
-    while merged and len(items) > 1:
-        merged = False
-        for i in range(len(items)):
-            for j in range(i + 1, len(items)):
-                if _collinear(items[i][0], items[j][0], params):
-                    idx = np.union1d(items[i][1], items[j][1])
-                    seg = segment_from_points(pts[idx], params)
-                    # A merge must still be one straight wall: the refit may not bend
-                    res = np.abs(pts[idx] @ seg.normal - seg.rho)
-                    if res.max() > _split_threshold(params):
-                        continue
-                    items[i] = (seg, idx)
-                    del items[j]
-                    merged = True
-                    break
-            if merged:
-                break
-    items.sort(key=lambda item: int(item[1][0]))
-    return items
-
-
-def _collinear(a: LineSegment, b: LineSegment, params: ExtractionParams) -> bool:
-    """Same line within the two fits' uncertainty plus the merge tolerances, extents close along it."""
-    d_alpha = math.remainder(a.alpha - b.alpha, 2.0 * math.pi)
-    d_rho = a.rho - b.rho
-    b_cov = b.covariance
-    if abs(d_alpha) > math.pi / 2:   # the same line seen with the normal flipped (ρ near 0)
-        d_alpha = math.remainder(d_alpha + math.pi, 2.0 * math.pi)
-        d_rho = a.rho + b.rho
-        b_cov = b_cov * np.array([[1.0, -1.0], [-1.0, 1.0]])
-    # Mahalanobis distance of (d_rho, d_alpha) under the summed 2x2 covariance, in closed form
-    # (called for every pair of pieces of every scan: numpy's solve costs more than the sum)
-    c_rr = float(a.covariance[0, 0] + b_cov[0, 0]) + params.merge_rho_m ** 2
-    c_ra = float(a.covariance[0, 1] + b_cov[0, 1])
-    c_aa = float(a.covariance[1, 1] + b_cov[1, 1]) + params.merge_alpha_rad ** 2
-    det = c_rr * c_aa - c_ra * c_ra
-    if (c_aa * d_rho * d_rho - 2.0 * c_ra * d_rho * d_alpha + c_rr * d_alpha * d_alpha) > _CHI2_2DOF_99 * det:
-        return False
-    # Gap between the two extents measured along a's line
-    t = a.direction
-    sa, sb = np.sort(a.endpoints @ t), np.sort(b.endpoints @ t)
-    gap = max(sa[0], sb[0]) - min(sa[1], sb[1])
-    return gap <= params.merge_gap_m
+_CHI2_2DOF_99 = 9.21
+_TWO_PI = 2.0 * math.pi
 
 
 def _split_threshold(params: ExtractionParams) -> float:
@@ -401,7 +214,305 @@ def _split_threshold(params: ExtractionParams) -> float:
     return max(params.split_distance_m, 4.0 * params.range_sigma_m)
 
 
-_CHI2_2DOF_99 = 9.21
+@njit(cache=True, nogil=True)
+def _normalise(rho, alpha):
+    if rho < 0.0:
+        rho, alpha = -rho, alpha + math.pi
+    return rho, (alpha + math.pi) % _TWO_PI - math.pi
+
+
+@njit(cache=True, nogil=True)
+def _fit(pts, regression):
+    """(ρ, α) of the points' line: orthogonal regression (the scatter's minor eigenvector), or
+    seed 001's y(x) / x(y) regression chosen by the spread, eqs. (4.1)-(4.4), (4.6)-(4.7)."""
+    n = pts.shape[0]
+    if regression:
+        sx = sy = sxx = syy = sxy = 0.0
+        for i in range(n):
+            x, y = pts[i, 0], pts[i, 1]
+            sx += x
+            sy += y
+            sxx += x * x
+            syy += y * y
+            sxy += x * y
+        t1, t2, t = sxx * n - sx * sx, syy * n - sy * sy, sxy * n - sx * sy
+        if t1 >= t2:
+            # y = m x + q, eq. (4.3): -m x + y = q, so ρ = q / sqrt(m² + 1) (eq. 4.6)
+            m = t / t1
+            q = (sy - m * sx) / n
+            norm = math.hypot(m, 1.0)
+            return _normalise(q / norm, math.atan2(1.0 / norm, -m / norm))
+        # x = s y + t, eq. (4.4): x - s y = t, so ρ = t / sqrt(s² + 1)
+        sl = t / t2
+        t0 = (sx - sl * sy) / n
+        norm = math.hypot(sl, 1.0)
+        return _normalise(t0 / norm, math.atan2(-sl / norm, 1.0 / norm))
+    cx = cy = 0.0
+    for i in range(n):
+        cx += pts[i, 0]
+        cy += pts[i, 1]
+    cx, cy = cx / n, cy / n
+    sxx = sxy = syy = 0.0
+    for i in range(n):
+        dx, dy = pts[i, 0] - cx, pts[i, 1] - cy
+        sxx += dx * dx
+        sxy += dx * dy
+        syy += dy * dy
+    alpha = 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
+    return _normalise(cx * math.cos(alpha) + cy * math.sin(alpha), alpha)
+
+
+@njit(cache=True, nogil=True)
+def _covariance(pts, alpha, range_sigma_m, out):
+    """line_covariance's Σ_ρα into out (2, 2)."""
+    c, sn = math.cos(alpha), math.sin(alpha)
+    m = float(pts.shape[0])
+    s1 = s2 = v0 = v1 = v2 = 0.0
+    for i in range(pts.shape[0]):
+        x, y = pts[i, 0], pts[i, 1]
+        across, s = x * c + y * sn, -x * sn + y * c
+        var_e = range_sigma_m ** 2 * across * across / max(x * x + y * y, 1e-24)
+        s1 += s
+        s2 += s * s
+        v0 += var_e
+        v1 += var_e * s
+        v2 += var_e * s * s
+    det = m * s2 - s1 * s1
+    inv = np.empty((2, 2))
+    if det > 1e-12 * max(m * s2, 1e-300):
+        inv[0, 0], inv[0, 1], inv[1, 0], inv[1, 1] = s2 / det, s1 / det, s1 / det, m / det
+    else:
+        inv[:, :] = np.linalg.pinv(np.array([[m, -s1], [-s1, s2]]))
+    mid = np.empty((2, 2))
+    mid[0, 0], mid[0, 1], mid[1, 0], mid[1, 1] = v0, -v1, -v1, v2
+    out[:, :] = inv @ mid @ inv
+
+
+@njit(cache=True, nogil=True)
+def _segment(pts, regression, range_sigma_m, row):
+    """The segment of points (n, 2) into row: its line, the extreme points projected on it (first
+    beam's end first), its covariance, n."""
+    rho, alpha = _fit(pts, regression)
+    c, sn = math.cos(alpha), math.sin(alpha)
+    lo = hi = 0
+    s_lo, s_hi = math.inf, -math.inf
+    for i in range(pts.shape[0]):
+        s = -pts[i, 0] * sn + pts[i, 1] * c
+        if s < s_lo:
+            s_lo, lo = s, i
+        if s > s_hi:
+            s_hi, hi = s, i
+    first, last = (s_lo, s_hi) if lo <= hi else (s_hi, s_lo)
+    row[0], row[1] = rho, alpha
+    row[2], row[3] = rho * c - first * sn, rho * sn + first * c
+    row[4], row[5] = rho * c - last * sn, rho * sn + last * c
+    cov = np.empty((2, 2))
+    _covariance(pts, alpha, range_sigma_m, cov)
+    row[6], row[7], row[8], row[9] = cov[0, 0], cov[0, 1], cov[1, 0], cov[1, 1]
+    row[10] = pts.shape[0]
+
+
+@njit(cache=True, nogil=True)
+def _line_residual_max(pts, idx, rho, alpha):
+    c, sn = math.cos(alpha), math.sin(alpha)
+    worst = 0.0
+    for i in idx:
+        worst = max(worst, abs(pts[i, 0] * c + pts[i, 1] * sn - rho))
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def _split(pts, start, end, split_m, pieces):
+    """IEPF on beams start..end (inclusive): split at the point farthest from the first-last chord
+    until every piece is straight; pieces appended as (start, end), the corner point in both halves
+    (seed 000 §3.1: s1 = p0..pj, s2 = pj..pn)."""
+    stack = [(start, end)]
+    while len(stack) > 0:
+        a, b = stack.pop()
+        if b - a + 1 < 3:
+            pieces.append((a, b))
+            continue
+        cx, cy = pts[b, 0] - pts[a, 0], pts[b, 1] - pts[a, 1]
+        length = math.hypot(cx, cy)
+        j, far = 0, -1.0
+        for k in range(b - a + 1):
+            rx, ry = pts[a + k, 0] - pts[a, 0], pts[a + k, 1] - pts[a, 1]
+            d = math.hypot(rx, ry) if length < 1e-9 else abs(rx * cy / length - ry * cx / length)
+            if d > far:
+                far, j = d, k
+        if far <= split_m or j == 0 or j == b - a:
+            pieces.append((a, b))
+            continue
+        stack.append((a + j, b))
+        stack.append((a, a + j))
+
+
+@njit(cache=True, nogil=True)
+def _sse_prefix(pts, idx, rho, alpha):
+    c, sn = math.cos(alpha), math.sin(alpha)
+    out = np.empty(idx.shape[0])
+    for k in range(idx.shape[0]):
+        i = idx[k]
+        out[k] = (pts[i, 0] * c + pts[i, 1] * sn - rho) ** 2
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _refine_breaks(pts, pieces, min_points):
+    """Move each split point to where the two neighbouring lines explain the points best.
+
+    IEPF's farthest point from a chord is near a corner, not always on it, and at an obtuse
+    corner the other wall's first points sit close to the line and bias the fit. Each pair
+    of pieces sharing a split point is refitted on its cores (the 25 % of points nearest the
+    split left out), and the break goes where the summed squared residuals are smallest.
+    """
+    for i in range(len(pieces) - 1):
+        a0, a1 = pieces[i]
+        b0, b1 = pieces[i + 1]
+        na, nb = a1 - a0 + 1, b1 - b0 + 1
+        if a1 != b0 or na < min_points or nb < min_points:
+            continue
+        cut_a, cut_b = max(2, na // 4), max(2, nb // 4)
+        rho_a, al_a = _fit(pts[a0:a1 + 1 - cut_a], False)
+        rho_b, al_b = _fit(pts[b0 + cut_b:b1 + 1], False)
+        window = np.arange(a1 + 1 - cut_a, b0 + cut_b + 1)     # a's last cut_a points, then b's next cut_b
+        res_a = _sse_prefix(pts, window, rho_a, al_a)
+        res_b = _sse_prefix(pts, window, rho_b, al_b)
+        w = window.shape[0]
+        # cost[k]: window[:k] go to a, window[k:] to b
+        tails = np.zeros(w + 1)
+        for k in range(w - 1, -1, -1):
+            tails[k] = tails[k + 1] + res_b[k]
+        best_k, best = 0, math.inf
+        head = 0.0
+        for k in range(w + 1):
+            cost = head + tails[k]
+            if cost < best:
+                best, best_k = cost, k
+            if k < w:
+                head += res_a[k]
+        pieces[i] = (a0, window[0] + best_k - 1)
+        pieces[i + 1] = (window[0] + best_k, b1)
+
+
+@njit(cache=True, nogil=True)
+def _trim_corner(pts, a, b):
+    """Drop end points whose residual to the piece's own fit is an outlier (a corner's other wall)."""
+    for _ in range(3):
+        n = b - a + 1
+        if n < 4:
+            return a, b
+        rho, alpha = _fit(pts[a:b + 1], False)
+        res = np.abs(pts[a:b + 1, 0] * math.cos(alpha) + pts[a:b + 1, 1] * math.sin(alpha) - rho)
+        spread = 3.0 * max(np.median(res) * 1.4826, 1e-4)
+        lo, hi = 0, n
+        while lo < hi - 2 and res[lo] > spread:
+            lo += 1
+        while hi - 2 > lo and res[hi - 1] > spread:
+            hi -= 1
+        if lo == 0 and hi == n:
+            return a, b
+        a, b = a + lo, a + hi - 1
+    return a, b
+
+
+@njit(cache=True, nogil=True)
+def _collinear(sa, sb, merge_rho_m, merge_alpha_rad, merge_gap_m):
+    """Same line within the two fits' uncertainty plus the merge tolerances, extents close along it."""
+    d_alpha = sa[1] - sb[1]
+    d_alpha -= _TWO_PI * np.round(d_alpha / _TWO_PI)
+    d_rho = sa[0] - sb[0]
+    sign = 1.0
+    if abs(d_alpha) > math.pi / 2:   # the same line seen with the normal flipped (ρ near 0)
+        d_alpha += math.pi
+        d_alpha -= _TWO_PI * np.round(d_alpha / _TWO_PI)
+        d_rho = sa[0] + sb[0]
+        sign = -1.0
+    # Mahalanobis distance of (d_rho, d_alpha) under the summed 2x2 covariance, in closed form
+    c_rr = sa[6] + sb[6] + merge_rho_m ** 2
+    c_ra = sa[7] + sign * sb[7]
+    c_aa = sa[9] + sb[9] + merge_alpha_rad ** 2
+    det = c_rr * c_aa - c_ra * c_ra
+    if (c_aa * d_rho * d_rho - 2.0 * c_ra * d_rho * d_alpha + c_rr * d_alpha * d_alpha) > _CHI2_2DOF_99 * det:
+        return False
+    # Gap between the two extents measured along a's line
+    tx, ty = -math.sin(sa[1]), math.cos(sa[1])
+    a0, a1 = sa[2] * tx + sa[3] * ty, sa[4] * tx + sa[5] * ty
+    b0, b1 = sb[2] * tx + sb[3] * ty, sb[4] * tx + sb[5] * ty
+    gap = max(min(a0, a1), min(b0, b1)) - min(max(a0, a1), max(b0, b1))
+    return gap <= merge_gap_m
+
+
+@njit(cache=True, nogil=True)
+def _extract(pts, r, increment, regression, range_sigma_m, min_gap_m, incidence_rad, split_m, min_points,
+             min_length_m, merge_rho_m, merge_alpha_rad, merge_gap_m):
+    """extract_segments' steps; one row per segment (see the comment above)."""
+    n = pts.shape[0]
+    step = min(max(increment, 1e-6), 0.5 * incidence_rad)
+    gain = math.sin(step) / math.sin(incidence_rad - step)
+    pieces = [(0, 0)]
+    pieces.clear()
+    # Adaptive clustering, seed 001 §4.1.1: the beam-to-beam step along a wall at incidence λ
+    start = 0
+    for i in range(1, n + 1):
+        if i < n and math.hypot(pts[i, 0] - pts[i - 1, 0], pts[i, 1] - pts[i - 1, 1]) <= \
+                min_gap_m + min(r[i - 1], r[i]) * gain:
+            continue
+        if i - start >= min_points:
+            # IEPF splitting of the cluster, pieces in beam order, breaks refined, corners trimmed
+            found = [(0, 0)]
+            found.clear()
+            _split(pts, start, i - 1, split_m, found)
+            found.sort()
+            _refine_breaks(pts, found, min_points)
+            for a, b in found:
+                if b - a + 1 >= min_points:
+                    a, b = _trim_corner(pts, a, b)
+                    if b - a + 1 >= min_points:
+                        pieces.append((a, b))
+        start = i
+    # Fit each piece, then merge collinear neighbours by refitting
+    members = []
+    rows = []
+    for a, b in pieces:
+        idx = np.arange(a, b + 1)
+        row = np.empty(11)
+        _segment(pts[idx], regression, range_sigma_m, row)
+        members.append(idx)
+        rows.append(row)
+    merged = True
+    while merged and len(rows) > 1:
+        merged = False
+        for i in range(len(rows)):
+            for j in range(i + 1, len(rows)):
+                if not _collinear(rows[i], rows[j], merge_rho_m, merge_alpha_rad, merge_gap_m):
+                    continue
+                idx = np.union1d(members[i], members[j])
+                row = np.empty(11)
+                _segment(pts[idx], regression, range_sigma_m, row)
+                # A merge must still be one straight wall: the refit may not bend
+                if _line_residual_max(pts, idx, row[0], row[1]) > split_m:
+                    continue
+                rows[i], members[i] = row, idx
+                rows.pop(j)
+                members.pop(j)
+                merged = True
+                break
+            if merged:
+                break
+    firsts = np.array([m[0] for m in members]) if len(members) else np.zeros(0, np.int64)
+    out = np.zeros((0, 11))
+    keep = []
+    for k in np.argsort(firsts, kind="mergesort"):
+        row = rows[k]
+        length = math.hypot(row[4] - row[2], row[5] - row[3])
+        if row[10] >= min_points and length >= min_length_m:
+            keep.append(row)
+    if len(keep):
+        out = np.empty((len(keep), 11))
+        for k in range(len(keep)):
+            out[k] = keep[k]
+    return out
 
 
 __all__ = ["ExtractionParams", "LineFit", "LineSegment", "extract_segments", "fit_line",

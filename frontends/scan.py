@@ -1,9 +1,11 @@
 """2D laser scans (sensor_msgs/LaserScan semantics) and their preprocessing."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from frontends.errors import FrontendError
 
@@ -62,16 +64,30 @@ def voxel_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """Indices, increasing, of the first point met in each occupied voxel."""
     if points.shape[0] == 0 or voxel_m <= 0:
         return np.arange(points.shape[0])
+    pts = np.ascontiguousarray(points, dtype=float)
     with np.errstate(over="ignore", invalid="ignore"):
-        cells = np.floor(points / voxel_m)               # the grid is anchored at the origin
-        cells -= cells.min(axis=0)
-        extent = cells.max(axis=0) + 1.0
+        lo, hi = np.floor(pts.min(axis=0) / voxel_m), np.floor(pts.max(axis=0) / voxel_m)
+        extent = hi - lo + 1.0
     if not np.all(np.isfinite(extent)) or extent[0] * extent[1] >= 2.0 ** 62:
         return np.arange(points.shape[0])    # voxels finer than the points can be told apart: keep all
-    cells = cells.astype(np.int64)
-    keys = cells[:, 0] * int(extent[1]) + cells[:, 1]
-    _, first = np.unique(keys, return_index=True)
-    return np.sort(first)
+    return _first_in_voxel(pts, voxel_m, lo[0], lo[1], int(extent[1]))
+
+
+@njit(cache=True, nogil=True)
+def _first_in_voxel(points, voxel_m, lo_x, lo_y, extent_y):
+    """Increasing indices of the first point in each voxel; cells anchored at the origin, keyed
+    (cx - lo_x) * extent_y + (cy - lo_y)."""
+    n = points.shape[0]
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        keys[i] = ((np.int64(math.floor(points[i, 0] / voxel_m)) - np.int64(lo_x)) * extent_y
+                   + np.int64(math.floor(points[i, 1] / voxel_m)) - np.int64(lo_y))
+    order = np.argsort(keys, kind="mergesort")
+    keep = np.zeros(n, np.bool_)
+    for k in range(n):
+        if k == 0 or keys[order[k]] != keys[order[k - 1]]:
+            keep[order[k]] = True
+    return np.flatnonzero(keep)
 
 
 def scan_normals(points: np.ndarray, angle_increment_rad: float, span_m: float = 0.25,
@@ -83,31 +99,50 @@ def scan_normals(points: np.ndarray, angle_increment_rad: float, span_m: float =
     break threshold growing with range, seed 001 §4.1.1). Window sums come
     from prefix sums, so the cost is O(n) whatever the window.
     """
-    n = points.shape[0]
+    pts = np.ascontiguousarray(points, dtype=float)
+    n = pts.shape[0]
     if n < 3:
         return np.zeros((n, 2)), np.zeros(n, bool)
-    r = np.hypot(points[:, 0], points[:, 1])
-    step = np.hypot(*np.diff(points, axis=0).T)
-    breaks = step > 0.15 + 0.05 * r[:-1]
-    seg = np.concatenate([[0], np.cumsum(breaks)])
-    starts = np.flatnonzero(np.concatenate([[True], seg[1:] != seg[:-1]]))
-    ends = np.concatenate([starts[1:] - 1, [n - 1]])
-    seg_start, seg_end = starts[seg], ends[seg]
-    spacing = np.maximum(r * abs(angle_increment_rad), 1e-3)
-    half = np.clip(np.ceil(0.5 * span_m / spacing), 2, 15).astype(int)
-    idx = np.arange(n)
-    lo = np.maximum(idx - half, seg_start)
-    hi = np.minimum(idx + half, seg_end)
-    count = (hi - lo + 1).astype(float)
-    x, y = points[:, 0], points[:, 1]
-    # Window moments from prefix sums
-    sums = [np.concatenate([[0.0], np.cumsum(v)]) for v in (x, y, x * x, y * y, x * y)]
-    sx, sy, sxx, syy, sxy = ((s[hi + 1] - s[lo]) / count for s in sums)
-    cxx, cyy, cxy = sxx - sx * sx, syy - sy * sy, sxy - sx * sy
-    half_tr = 0.5 * (cxx + cyy)
-    root = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy ** 2, 0.0))
-    lam_min, lam_max = half_tr - root, half_tr + root
-    phi = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)
-    normals = np.column_stack([-np.sin(phi), np.cos(phi)])
-    planar = (count >= 3) & (lam_min <= planarity * np.maximum(lam_max, 1e-12)) & (lam_max > 0)
+    normals, planar = np.empty((n, 2)), np.empty(n, np.bool_)
+    _normals_kernel(pts, abs(float(angle_increment_rad)), span_m, planarity, normals, planar)
     return normals, planar
+
+
+@njit(cache=True, nogil=True)
+def _normals_kernel(points, increment, span_m, planarity, normals, planar):
+    n = points.shape[0]
+    x, y = points[:, 0], points[:, 1]
+    r = np.sqrt(x * x + y * y)
+    # Segments: consecutive points closer than the adaptive break threshold
+    seg_start = np.empty(n, np.int64)
+    seg_end = np.empty(n, np.int64)
+    start = 0
+    for i in range(1, n + 1):
+        if i == n or math.hypot(x[i] - x[i - 1], y[i] - y[i - 1]) > 0.15 + 0.05 * r[i - 1]:
+            seg_start[start:i] = start
+            seg_end[start:i] = i - 1
+            start = i
+    # Prefix sums of the window moments
+    sx, sy = np.zeros(n + 1), np.zeros(n + 1)
+    sxx, syy, sxy = np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1)
+    for i in range(n):
+        sx[i + 1] = sx[i] + x[i]
+        sy[i + 1] = sy[i] + y[i]
+        sxx[i + 1] = sxx[i] + x[i] * x[i]
+        syy[i + 1] = syy[i] + y[i] * y[i]
+        sxy[i + 1] = sxy[i] + x[i] * y[i]
+    for i in range(n):
+        spacing = max(r[i] * increment, 1e-3)
+        half = min(max(int(math.ceil(0.5 * span_m / spacing)), 2), 15)
+        lo, hi = max(i - half, seg_start[i]), min(i + half, seg_end[i])
+        count = float(hi - lo + 1)
+        mx, my = (sx[hi + 1] - sx[lo]) / count, (sy[hi + 1] - sy[lo]) / count
+        cxx = (sxx[hi + 1] - sxx[lo]) / count - mx * mx
+        cyy = (syy[hi + 1] - syy[lo]) / count - my * my
+        cxy = (sxy[hi + 1] - sxy[lo]) / count - mx * my
+        half_tr = 0.5 * (cxx + cyy)
+        root = math.sqrt(max(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
+        lam_min, lam_max = half_tr - root, half_tr + root
+        phi = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
+        normals[i, 0], normals[i, 1] = -math.sin(phi), math.cos(phi)
+        planar[i] = count >= 3 and lam_min <= planarity * max(lam_max, 1e-12) and lam_max > 0

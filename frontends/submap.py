@@ -1,9 +1,11 @@
 """Local maps for scan matching: keyframe scans with normals, merged into one reference cloud."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from frontends.icp import ReferenceCloud, reference_from_oriented
 from frontends.pose2d import transform_points
@@ -38,13 +40,29 @@ def orient_scan(points_laser: np.ndarray, angle_increment_rad: float, base2laser
 
 def assemble_reference(anchor2scans: np.ndarray, scans: list[OrientedScan], voxel_m: float) -> ReferenceCloud:
     """One reference cloud, in the anchor frame, from scans with poses anchor2scans (k, 3)."""
-    pts, nrm, pla = [], [], []
-    for pose, sc in zip(anchor2scans, scans):
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        pts.append(transform_points(pose, sc.points))
-        nrm.append(sc.normals @ np.array([[c, s], [-s, c]]))
-        pla.append(sc.planar)
-    return merged_reference(np.vstack(pts), np.vstack(nrm), np.concatenate(pla), voxel_m)
+    poses = np.ascontiguousarray(anchor2scans, dtype=float).reshape(-1, 3)
+    sizes = np.array([sc.size for sc in scans], dtype=np.int64)
+    pts = np.concatenate([sc.points for sc in scans]) if scans else np.zeros((0, 2))
+    nrm = np.concatenate([sc.normals for sc in scans]) if scans else np.zeros((0, 2))
+    pla = np.concatenate([sc.planar for sc in scans]) if scans else np.zeros(0, bool)
+    placed_pts, placed_nrm = np.empty_like(pts), np.empty_like(nrm)
+    _place(pts, nrm, sizes, poses, placed_pts, placed_nrm)
+    return merged_reference(placed_pts, placed_nrm, pla, voxel_m)
+
+
+@njit(cache=True, nogil=True)
+def _place(points, normals, sizes, poses, out_points, out_normals):
+    """Points and normals of consecutive scans (``sizes`` rows each) moved by their poses (k, 3)."""
+    row = 0
+    for k in range(sizes.shape[0]):
+        c, s = math.cos(poses[k, 2]), math.sin(poses[k, 2])
+        tx, ty = poses[k, 0], poses[k, 1]
+        for i in range(row, row + sizes[k]):
+            px, py = points[i, 0], points[i, 1]
+            out_points[i, 0], out_points[i, 1] = tx + c * px - s * py, ty + s * px + c * py
+            nx, ny = normals[i, 0], normals[i, 1]
+            out_normals[i, 0], out_normals[i, 1] = c * nx - s * ny, s * nx + c * ny
+        row += sizes[k]
 
 
 def merged_reference(points: np.ndarray, normals: np.ndarray, planar: np.ndarray, voxel_m: float) -> ReferenceCloud:

@@ -161,9 +161,9 @@ def test_directions_held_by_few_pairs_lose_information():
     normals = np.vstack([walls, frames])
     J = np.column_stack([normals, rng.normal(0.0, 1.0, len(normals))])
     info = J.T @ J / 0.02 ** 2
-    limited = _limit_by_support(info, J, min_support=10.0)
+    limited = _limit_by_support(info, J[:, :2].T @ J[:, :2], min_support=10.0)
     assert limited[1, 1] == pytest.approx(info[1, 1], rel=1e-9)     # 200 pairs: untouched
     assert limited[0, 0] == pytest.approx(info[0, 0] * 4.0 / 10.0, rel=1e-9)
     assert limited[2, 2] == pytest.approx(info[2, 2], rel=1e-9)     # heading block left alone
-    full = _limit_by_support(info, J, min_support=4.0)
+    full = _limit_by_support(info, J[:, :2].T @ J[:, :2], min_support=4.0)
     np.testing.assert_allclose(full, info, rtol=1e-9)

@@ -52,8 +52,8 @@ def rel(path: Path) -> str:
 
 
 @pytest.mark.parametrize("path", modules("frontends"), ids=rel)
-def test_frontends_import_only_numpy_scipy_and_themselves(path):
-    foreign = imported(path) - STDLIB - {"numpy", "scipy", "frontends"}
+def test_frontends_import_only_numpy_scipy_numba_and_themselves(path):
+    foreign = imported(path) - STDLIB - {"numpy", "scipy", "numba", "frontends"}
     assert not foreign, f"{rel(path)} imports {sorted(foreign)}"
 
 
