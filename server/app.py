@@ -9,6 +9,7 @@ from fastapi import FastAPI
 
 from server import auth, problems
 from server.bodies import document_bodies
+from server.concurrency import RequestLimit
 from server.limits import BodySizeLimit
 from server.manager import SessionManager
 from server.metrics import Metrics
@@ -79,9 +80,10 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     app.state.products = MapProducts()
     app.state.metrics = Metrics()
     problems.install(app)
-    # Outermost last: request id and logging, then auth (before any body is read), then the body limits
+    # Outermost last: request id and logging, the requests in flight, auth (before any body is read), body limits
     app.add_middleware(BodySizeLimit, max_body_bytes=settings.max_body_bytes, body_timeout_s=settings.body_timeout_s)
     app.add_middleware(auth.ApiKeyAuth, key_hashes=settings.api_key_hashes)
+    app.add_middleware(RequestLimit, limit=settings.limit_concurrency)
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     guarded = {"dependencies": auth.route_dependencies(settings.auth_enabled),
                "responses": problem_responses(400, *((401,) if settings.auth_enabled else ()), 422)}

@@ -24,10 +24,21 @@ def serve(host: str | None = None, port: int | None = None, data_dir: str | Path
     log.info("starting", extra={"host": settings.host, "port": settings.port, "data_dir": str(settings.data_dir),
                                 "auth": "api-keys" if settings.auth_enabled else "open",
                                 "api_keys": len(settings.api_key_hashes)})
+    uvicorn.Server(uvicorn_config(create_app(settings), settings)).run()
+
+
+def uvicorn_config(app, settings: Settings):
+    """uvicorn's configuration for the service: its h11 protocol with a request-head deadline and a connection
+    cap (server.connections); the requests in flight are bounded by the app itself (server.concurrency)."""
+    import uvicorn
+
+    from server.connections import guarded_h11
+
     # Our middleware logs each request (with its id): uvicorn's access log would say it twice
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
-                log_config=None, access_log=False, limit_concurrency=settings.limit_concurrency,
-                timeout_keep_alive=settings.timeout_keep_alive_s, timeout_graceful_shutdown=10)
+    return uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                          log_config=None, access_log=False, ws="none", lifespan="on",
+                          http=guarded_h11(settings.request_head_timeout_s, settings.max_connections),
+                          timeout_keep_alive=settings.timeout_keep_alive_s, timeout_graceful_shutdown=10)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -2,7 +2,9 @@
 
 Totals only: no per-session labels (sessions come and go, and a label per session
 would grow without bound). HTTP figures are labelled by route *template*
-(``/v1/sessions/{session_id}/batches``), method and status, which are bounded.
+(``/v1/sessions/{session_id}/batches``, or ``unmatched``), method and status, each from
+a fixed set: a method outside RFC 9110's is counted as ``other``, so a client making
+methods up cannot grow the exposition (or the memory behind it).
 Counters count since the process started (a restart replays each log, and counts it again).
 """
 from __future__ import annotations
@@ -14,6 +16,10 @@ from collections import defaultdict
 
 # Latency buckets of HTTP requests, s (Prometheus' usual ladder, finer at the fast end)
 DURATION_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+# The request methods of RFC 9110 (and PATCH): any other is labelled "other"
+HTTP_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT"})
+OTHER_METHOD = "other"
 
 # name -> help text of the counters the service keeps
 COUNTERS = {
@@ -51,6 +57,7 @@ class Metrics:
             return self._counters[name]
 
     def observe_request(self, method: str, route: str, status: int, duration_s: float) -> None:
+        method = method if method in HTTP_METHODS else OTHER_METHOD
         with self._lock:
             self._requests[(method, route, str(status))] += 1
             entry = self._durations.setdefault((method, route), [[0] * (len(DURATION_BUCKETS_S) + 1), 0.0])

@@ -16,8 +16,13 @@ What each protects:
 - ``max_pending_batches``: how far a session's worker may fall behind its robot;
   429 with Retry-After beyond, so a client that posts faster than its session is
   processed slows down instead of growing the backlog without bound.
-- ``limit_concurrency``, ``timeout_keep_alive_s``: uvicorn's connection budget (503
-  beyond) and how long an idle keep-alive connection is held.
+- ``limit_concurrency``: requests in flight at once (503 beyond); a connection counts
+  only while a request of it is being answered. ``request_head_timeout_s``: a
+  connection whose request head is not complete this long after it opened (or after
+  the first byte of a later request) is closed, so silent sockets cannot pile up.
+  ``max_connections``: sockets held at once; one more closes the one waiting longest
+  for a request head. ``timeout_keep_alive_s``: how long an idle keep-alive connection
+  is held between requests.
 - ``render_concurrency``, ``flush_concurrency``: map renders (CPU) and flush waits
   (which park a thread up to ``flush_timeout_s``) run on thread pools of their own,
   so neither can take the threads that serve batch POSTs.
@@ -76,7 +81,13 @@ class Settings(BaseSettings):
                                                              "in open mode, sessions in all")
     max_pending_batches: int = Field(1000, gt=0, description="accepted but unprocessed batches of one session "
                                                              "(429 with Retry-After beyond)")
-    limit_concurrency: int = Field(256, gt=0, description="uvicorn: connections and tasks at once (503 beyond)")
+    limit_concurrency: int = Field(256, gt=0, description="requests in flight at once (503 beyond); idle "
+                                                          "connections do not count")
+    request_head_timeout_s: float = Field(5.0, gt=0, description="a connection's request head must be complete "
+                                                                 "this long after it opened (or after the "
+                                                                 "request's first byte), s; closed otherwise")
+    max_connections: int = Field(1024, gt=0, description="open connections at once; one more closes the one "
+                                                         "waiting longest for a request head")
     timeout_keep_alive_s: float = Field(5.0, gt=0, description="uvicorn: idle keep-alive connections closed after, s")
     render_concurrency: int = Field(2, gt=0, description="map renders at once (others wait their turn)")
     flush_concurrency: int = Field(64, gt=0, description="flush requests waiting at once (others wait their turn)")

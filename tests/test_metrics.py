@@ -99,3 +99,20 @@ def test_metrics_render_escapes_labels():
     parsed = parse_metrics(text)
     assert parsed['cairn_http_requests_total{method="GET",route="odd\\"route\\\\",status="200"}'] == 1
     assert parsed["cairn_sessions"] == 2
+
+
+HTTP_METHODS = {"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT", "other"}
+
+
+def test_made_up_methods_do_not_grow_the_metrics(server):
+    with server.client() as c:
+        c.request("BREW", "/healthz")
+        before = len(c.get("/metrics").text)
+        for k in range(300):
+            assert c.request(f"M{k:04d}XYZ", "/healthz").status_code == 405
+            c.request(f"Q{k:04d}", f"/nowhere/{k}")
+        text = c.get("/metrics").text
+    labels = set(re.findall(r'method="([^"]*)"', text))
+    assert labels <= HTTP_METHODS, sorted(labels - HTTP_METHODS)[:5]
+    assert len(text) < before + 2000, (before, len(text))   # a few new counts, no new series per method
+    assert parse_metrics(text)['cairn_http_requests_total{method="other",route="/healthz",status="405"}'] >= 300
