@@ -46,11 +46,9 @@ class PointGrid:
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         cell_m = max(cell_m, float((hi - lo).max()) / (MAX_SIDE_CELLS - 1))
         width, height = (int(v) + 1 for v in np.floor((hi - lo) / cell_m))
-        cells = np.floor((pts - lo) / cell_m).astype(np.int64)
-        keys = cells[:, 1] * width + cells[:, 0]
-        order = np.argsort(keys, kind="stable").astype(np.int32)
         starts = np.zeros(width * height + 1, np.int32)
-        np.cumsum(np.bincount(keys, minlength=width * height), out=starts[1:])
+        order = np.empty(pts.shape[0], np.int32)
+        _bucket(pts, lo[0], lo[1], cell_m, width, height, starts, order)
         return cls(pts, lo, cell_m, width, height, starts, order)
 
     def query(self, queries: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -104,6 +102,24 @@ def nearest(qx, qy, points, ox, oy, cell_m, width, height, starts, order, radius
         if best >= 0 and best_d2 <= reach * reach:
             break
     return best, best_d2
+
+
+@njit(cache=True, nogil=True)
+def _bucket(points, ox, oy, cell_m, width, height, starts, order):
+    """Counting sort of the points by cell: fills starts (cells + 1,) and order (m,)."""
+    m = points.shape[0]
+    keys = np.empty(m, np.int64)
+    for i in range(m):
+        cx = min(int(math.floor((points[i, 0] - ox) / cell_m)), width - 1)
+        cy = min(int(math.floor((points[i, 1] - oy) / cell_m)), height - 1)
+        keys[i] = cy * width + cx
+        starts[keys[i] + 1] += 1
+    for c in range(width * height):
+        starts[c + 1] += starts[c]
+    fill = starts[:-1].copy()
+    for i in range(m):
+        order[fill[keys[i]]] = i
+        fill[keys[i]] += 1
 
 
 @njit(cache=True, nogil=True)

@@ -15,6 +15,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from graph.errors import GraphError
+from graph.loop_outliers import Constraint, chi2_at, loop_inliers
 from graph.line_factors import (FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, HUBER_SCALE, landmark_line,
                                 pose_line_factor)
 
@@ -36,12 +37,6 @@ class FactorRecord:
 def gaussian_from_information(information: np.ndarray) -> gtsam.noiseModel.Base:
     info = 0.5 * (information + information.T)
     return gtsam.noiseModel.Gaussian.Information(info)
-
-
-def _gaussian_between(rec: FactorRecord) -> gtsam.BetweenFactorPose2:
-    """A record's relative-pose factor without its robust kernel."""
-    return gtsam.BetweenFactorPose2(X(rec.i), X(rec.j), gtsam.Pose2(*map(float, rec.measurement)),
-                                    gaussian_from_information(rec.information))
 
 
 BATCH_MAX_ITERATIONS = 50
@@ -94,7 +89,9 @@ class PoseGraph:
         self._prior: tuple[np.ndarray, np.ndarray] | None = None
         self._n = 0
         self._cauchy_scale = cauchy_scale
-        self._estimate = gtsam.Values()
+        self._values = gtsam.Values()        # the estimate when last read in full (see ``_estimate``)
+        self._stale = False                  # iSAM2 has updated since
+        self._poses: np.ndarray | None = None   # keyframe rows of the full estimate, when read
         self.updates = 0
         self.batch_optimisations = 0
         self.optimise_s = 0.0
@@ -106,6 +103,21 @@ class PoseGraph:
     @property
     def size(self) -> int:
         return self._n
+
+    @property
+    def _estimate(self) -> gtsam.Values:
+        """The whole estimate, read from iSAM2 once per update that needs it (an O(n) copy)."""
+        if self._stale:
+            self._values = self._isam.calculateEstimate()
+            self._stale = False
+        return self._values
+
+    def _set_estimate(self, values: gtsam.Values) -> None:
+        self._values, self._stale, self._poses = values, False, None
+
+    def _updated(self) -> None:
+        """iSAM2 changed the estimate: reads go to it, not to the last copy."""
+        self._stale, self._poses = True, None
 
     @property
     def records(self) -> tuple[FactorRecord, ...]:
@@ -121,7 +133,6 @@ class PoseGraph:
         self._new_factors.add(f)
         self._all_factors.add(f)
         self._other_factors.append(f)
-        self._prior_factor = f
         self._new_values.insert(X(0), p)
         self._prior = (np.asarray(pose, float), np.asarray(sigmas, float))
         self._n = 1
@@ -157,8 +168,9 @@ class PoseGraph:
                              huber_scale: float | None = HUBER_SCALE, anchors: bool = False) -> None:
         """Keyframe i (estimated at base2map) saw landmark k as the laser-frame line ``measured`` (ρ, α)
         with covariance (2, 2); ``anchors`` for the sighting the landmark was made from."""
-        values = self._new_values if self._new_values.exists(L(k)) else self._estimate
-        f = pose_line_factor(X(i), L(k), measured, covariance, base2laser, base2map, values.atPose2(L(k)),
+        landmark = (self._new_values.atPose2(L(k)) if self._new_values.exists(L(k))
+                    else self._isam.calculateEstimatePose2(L(k)))
+        f = pose_line_factor(X(i), L(k), measured, covariance, base2laser, base2map, landmark,
                              floor_sigmas[0], floor_sigmas[1], huber_scale, anchors)
         self._new_factors.add(f)
         self._all_factors.add(f)
@@ -198,7 +210,7 @@ class PoseGraph:
             self._isam.update()
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
-        self._estimate = self._isam.calculateEstimate()
+        self._updated()
         dt = time.perf_counter() - t0
         self.updates += 1
         self.optimise_s += dt
@@ -223,18 +235,15 @@ class PoseGraph:
             result = gtsam.LevenbergMarquardtOptimizer(self._all_factors, start, params).optimize()
         self._isam = gtsam.ISAM2(self._params)
         self._isam.update(self._all_factors, result)
-        self._estimate = self._isam.calculateEstimate()
+        self._updated()
         self.batch_optimisations += 1
         self.optimise_s += time.perf_counter() - t0
 
     def loop_chi2(self) -> dict[tuple[int, int], float]:
         """{(i, j): squared Mahalanobis residual at the current estimate} of every loop closure."""
-        out = {}
-        for rec, f in zip(self._records, self._record_factors):
-            if rec.kind == "loop":
-                r = np.asarray(f.unwhitenedError(self._estimate))
-                out[(rec.i, rec.j)] = float(r @ rec.information @ r)
-        return out
+        loops = [rec for rec in self._records if rec.kind == "loop"]
+        chi2 = chi2_at([Constraint(r.i, r.j, r.measurement, r.information) for r in loops], self.poses())
+        return {(r.i, r.j): float(c) for r, c in zip(loops, chi2)}
 
     def retracted_loops(self) -> list[tuple[int, int]]:
         """(i, j) of the loop closures out of the graph (``retract_outlier_loops``)."""
@@ -252,7 +261,8 @@ class PoseGraph:
         that arrived one at a time against two wrong ones win once they outnumber them.
         A loop whose residual at GNC's optimum stays beyond ``inlier_chi2`` (weight < 0.5)
         is out of the graph, the rest in; the whole graph is then re-optimised from GNC's
-        poses (also when nothing changed, if they lie in a better basin).
+        poses (also when nothing changed, if they lie in a better basin). GNC runs on the
+        keyframes the loops touch, the chains between them folded (graph.loop_outliers).
         Returns (retracted, reinstated) loops as (i, j).
         """
         if self._new_factors.size():
@@ -263,26 +273,10 @@ class PoseGraph:
         if not candidates:
             return [], []
         t0 = time.perf_counter()
-        poses = gtsam.NonlinearFactorGraph()
-        poses.add(self._prior_factor)
-        known = [0]
-        for rec in self._records:
-            if rec.kind != "loop":
-                poses.add(_gaussian_between(rec))
-                known.append(poses.size() - 1)
-        first_loop = poses.size()
-        for rec, _ in candidates:
-            poses.add(_gaussian_between(rec))
-        start = gtsam.Values()
-        for i in range(self._n):
-            start.insert(X(i), self._estimate.atPose2(X(i)))
-        params = gtsam.GncLMParams()
-        params.setLossType(gtsam.GncLossType.TLS)
-        params.setKnownInliers(known)
-        gnc = gtsam.GncLMOptimizer(poses, start, params)
-        gnc.setInlierCostThresholds(0.5 * inlier_chi2)         # a factor's error is half its chi2
-        result = gnc.optimize()
-        inlier = np.asarray(gnc.getWeights())[first_loop:] >= 0.5
+        poses = self.poses()
+        known = [Constraint(r.i, r.j, r.measurement, r.information) for r in self._records if r.kind != "loop"]
+        loops = [Constraint(r.i, r.j, r.measurement, r.information) for r, _ in candidates]
+        inlier, moved = loop_inliers(poses, self._prior, known, loops, inlier_chi2)
         self.optimise_s += time.perf_counter() - t0
         retracted = [(c[0].i, c[0].j) for c, ok in zip(candidates[:n_active], inlier[:n_active]) if not ok]
         reinstated = [(c[0].i, c[0].j) for c, ok in zip(candidates[n_active:], inlier[n_active:]) if ok]
@@ -297,7 +291,7 @@ class PoseGraph:
                 self._all_factors.add(f)
         start = gtsam.Values(self._estimate)
         for i in range(self._n):
-            start.update(X(i), result.atPose2(X(i)))
+            start.update(X(i), gtsam.Pose2(*map(float, moved[i])))
         if retracted or reinstated or self._all_factors.error(start) < self._all_factors.error(self._estimate):
             self.reoptimise_batch(start)
         if retracted or reinstated:
@@ -305,18 +299,23 @@ class PoseGraph:
         return retracted, reinstated
 
     def pose(self, i: int) -> np.ndarray:
-        p = self._estimate.atPose2(X(i))
+        """(3,) current estimate of keyframe i (read alone: no copy of the whole estimate)."""
+        p = self._values.atPose2(X(i)) if not self._stale else self._isam.calculateEstimatePose2(X(i))
         return np.array([p.x(), p.y(), p.theta()])
 
     def poses(self) -> np.ndarray:
         """(n, 3) current estimate of every keyframe, in index order."""
         if self._n == 0:
             return np.zeros((0, 3))
-        # Rows in key order, and line landmarks L(k) (Pose2 too) sort before the keyframes X(i)
-        arr = np.asarray(gtsam.utilities.extractPose2(self._estimate), float).reshape(-1, 3)
-        keys = np.asarray(self._estimate.keys(), np.uint64)
-        n_keyframes = int(np.count_nonzero((keys >> np.uint64(56)) == X(0) >> 56))
-        return arr[len(arr) - n_keyframes:]
+        if self._poses is None:
+            # Rows in key order, and line landmarks L(k) (Pose2 too) sort before the keyframes X(i)
+            values = self._estimate
+            arr = np.asarray(gtsam.utilities.extractPose2(values), float).reshape(-1, 3)
+            keys = np.asarray(values.keys(), np.uint64)
+            n_keyframes = int(np.count_nonzero((keys >> np.uint64(56)) == X(0) >> 56))
+            self._poses = arr[len(arr) - n_keyframes:]
+            self._poses.flags.writeable = False
+        return self._poses
 
     def marginal_covariance(self, i: int) -> np.ndarray:
         return np.asarray(self._isam.marginalCovariance(X(i)))

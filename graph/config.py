@@ -334,9 +334,7 @@ class SessionConfig(_Strict):
     odometry_noise: OdometryNoise = Field(default_factory=OdometryNoise)
     wheels: WheelConfig = Field(default_factory=WheelConfig)
     background: bool = Field(
-        True, description="run loop verification, line extraction and refinement matches in a child process while "
-                          "the session thread goes on (graph.offload); off: all in the session thread. The map is "
-                          "the same either way")
+        False, description="accepted and ignored: every frontend job runs in the session's own thread")
     odometry_calibration: bool = Field(
         True, description="learn and remove systematic odometry error (scale, turn scale, drift) from scan matching")
     fusion: FusionMode = FusionMode.ci

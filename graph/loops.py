@@ -17,10 +17,10 @@ along-track information is marginalised out and its along-track offset is the
 estimate's, so a slide along the walls can neither pull the map nor fail the
 gates (``loop_closure.corridor_loops``; off, corridor matches are refused).
 
-The work is split so that the scan matching can run in another process: ``LoopCloser``
-proposes a candidate and ``prepare``s a self-contained ``VerifyJob``; ``LoopVerifier.run``
-(pure, but for a cache of local maps) turns it into a ``VerifyOutcome``; ``LoopCloser.finish``
-books it and ``gate`` decides. ``LoopCloser.verify`` does all three in the calling thread.
+The work is split so that each step can be read and tested alone: ``LoopCloser`` proposes a
+candidate and ``prepare``s a self-contained ``VerifyJob``; ``LoopVerifier.run`` (pure, but for
+a cache of local maps) turns it into a ``VerifyOutcome``; ``LoopCloser.finish`` books it and
+``gate`` decides. ``LoopCloser.verify`` does all three; graph.loop_search applies the result.
 """
 from __future__ import annotations
 
@@ -96,13 +96,11 @@ class LoopVerifier:
     """The scan matching of loop verification: correlative search, ICP, quality gates.
 
     Holds nothing but a cache of local maps (each a pure function of its job's keyframes), so
-    it gives the same outcome for the same job in any process (graph.offload).
+    it gives the same outcome for the same job whenever it runs.
     """
 
     # Its hits come from consecutive keyframes verified against the same place, so a few maps
-    # keep them all: an Intel replay's verification takes as long with 8 as with 256 (2.6 s), and
-    # its largest cache holds 10 MB instead of 137 (ACES: 36 MB instead of 148). A session's child
-    # process holds one of these for as long as it runs.
+    # keep them all.
     MAX_CACHED_MAPS = 8
 
     def __init__(self, cfg: LoopClosure, icp: IcpParams, covariance_inflation: float):
@@ -116,12 +114,6 @@ class LoopVerifier:
     def cached_maps(self) -> int:
         """How many local maps the cache holds."""
         return len(self._local_maps)
-
-    def __getstate__(self) -> dict:
-        """Pickled without its cache (for the child process): the maps are made again there."""
-        state = dict(self.__dict__)
-        state["_local_maps"] = OrderedDict()
-        return state
 
     def run(self, job: VerifyJob) -> VerifyOutcome:
         """Match keyframe k's points against j's local map; no match when it is not convincing."""

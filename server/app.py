@@ -1,7 +1,7 @@
 """The FastAPI app factory. Nothing heavy happens at import; the store and workers start in lifespan."""
 from __future__ import annotations
 
-import threading
+import logging
 from contextlib import asynccontextmanager
 
 import anyio
@@ -11,6 +11,7 @@ from server import auth, problems
 from server.bodies import document_bodies
 from server.concurrency import RequestLimit
 from server.limits import BodySizeLimit
+from server.localize_limits import GlobalLocalizeSlots
 from server.manager import SessionManager
 from server.metrics import Metrics
 from server.products import MapProducts
@@ -18,10 +19,12 @@ from server.request_context import RequestContext
 from server.routes import batches, health, lines, localize, map_store, maps, metrics, sessions, spots, trajectory
 from server.routes import problem_responses
 from server.settings import Settings, get_settings
-from server.store import SqliteStore
+from server.store import SqliteStore, StoreError
 from server.worker import PipelineFactory, default_pipeline
 
 API_VERSION = "0.1.0"
+
+log = logging.getLogger("cairn.server")
 
 
 def _description(settings: Settings) -> str:
@@ -36,8 +39,15 @@ def _description(settings: Settings) -> str:
         f"{settings.max_beams_per_scan} beams per scan (`MAX_BEAMS_PER_SCAN`); "
         f"flush waits at most {settings.flush_timeout_s} s (`FLUSH_TIMEOUT_S`); "
         f"{settings.max_sessions_per_key} live sessions per API key (`MAX_SESSIONS_PER_KEY`, 422 beyond); "
+        f"{settings.max_sessions} live sessions in all (`MAX_SESSIONS`, 503 beyond); "
         f"{settings.max_pending_batches} unprocessed batches per session (`MAX_PENDING_BATCHES`, "
-        "429 with Retry-After beyond).\n\n"
+        "429 with Retry-After beyond); "
+        f"{settings.limit_concurrency} requests in flight (`LIMIT_CONCURRENCY`, 503 beyond); a request head "
+        f"must arrive within {settings.request_head_timeout_s} s (`REQUEST_HEAD_TIMEOUT_S`); "
+        f"global localisation: about {settings.max_global_localize_rays:.3g} map-scan rays "
+        f"(`MAX_GLOBAL_LOCALIZE_RAYS`, 422 beyond), {settings.global_localize_concurrency} at once "
+        "(`GLOBAL_LOCALIZE_CONCURRENCY`, 503 beyond). Bodies are JSON (`Content-Type: application/json`, "
+        "415 otherwise).\n\n"
         + ("**Auth**: every `/v1` request needs `Authorization: Bearer <key>` (401 without or with an unknown "
            "key); a session belongs to the key that created it, and another key's session is a 404."
            if settings.auth_enabled else "**Auth**: open mode (no API keys configured).")
@@ -52,18 +62,21 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     async def lifespan(app: FastAPI):
         if pipeline_factory is default_pipeline:
             import graph.pipeline  # noqa: F401  -- load GTSAM now, not inside the first session's first batch
-            from graph.offload import start_forkserver
-            # the sessions' child processes fork from it; started beside the service, not in a session's batch
-            threading.Thread(target=start_forkserver, name="cairn-forkserver", daemon=True).start()
-        manager = SessionManager(SqliteStore(settings.store_path), pipeline_factory,
-                                 max_sessions_per_key=settings.max_sessions_per_key,
-                                 max_pending_batches=settings.max_pending_batches, metrics=app.state.metrics,
-                                 compute_slots=settings.compute_concurrency)
+        try:
+            store = SqliteStore(settings.store_path, max_bytes=settings.max_store_bytes)
+        except StoreError as exc:   # a damaged store: stop here rather than start without its sessions
+            log.critical("refusing to start: %s", exc)
+            raise
+        manager = SessionManager(store, pipeline_factory, max_sessions_per_key=settings.max_sessions_per_key,
+                                 max_sessions=settings.max_sessions, max_pending_batches=settings.max_pending_batches,
+                                 metrics=app.state.metrics, compute_slots=settings.compute_concurrency)
         manager.start()
         app.state.manager = manager
         # Thread pools of their own: renders (CPU) and flush waits cannot take the batch POSTs' threads
         app.state.render_limiter = anyio.CapacityLimiter(settings.render_concurrency)
         app.state.flush_limiter = anyio.CapacityLimiter(settings.flush_concurrency)
+        # global localisation: seconds of CPU each, a few at once, refused beyond (server.localize_limits)
+        app.state.global_localize_slots = GlobalLocalizeSlots(settings.global_localize_concurrency)
         try:
             yield
         finally:
@@ -90,5 +103,6 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     for module in (sessions, batches, trajectory, maps, lines, spots, map_store, localize, health):
         app.include_router(module.router, **({} if module is health else guarded))
     app.include_router(metrics.router)
-    document_bodies(app, *batches.OPENAPI_BODIES)
+    document_bodies(app, *batches.OPENAPI_BODIES, *sessions.OPENAPI_BODIES, *map_store.OPENAPI_BODIES,
+                    *localize.OPENAPI_BODIES)
     return app

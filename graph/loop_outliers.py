@@ -1,0 +1,140 @@
+"""Which loop closures the rest of a pose graph contradicts: GNC over the graph with its chains folded.
+
+Graduated non-convexity (Yang et al. 2020) with the truncated-least-squares loss decides each
+loop closure's weight while the prior, the sequential edges and other known constraints stay
+Gaussian. Between two keyframes that any loop or known non-sequential constraint touches, the
+keyframes in the middle are held only by the sequential edges, so the chain between them is
+folded into one edge -- the composed measurement with its compounded covariance (seed 000
+eqs. 9-11 in the Pose2 tangent) -- which changes no loop's residual to first order and leaves
+GNC a graph of the touched keyframes only.
+
+Also: the Mahalanobis residuals of relative-pose constraints at given poses, vectorised, so a
+conflict check costs no factor evaluation through GTSAM.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from frontends.pose2d import between, compose
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """Relative pose of keyframe j in keyframe i with its information (3, 3), Pose2 tangent at the measurement."""
+
+    i: int
+    j: int
+    measurement: np.ndarray
+    information: np.ndarray
+
+
+def pose2_logmap(poses: np.ndarray) -> np.ndarray:
+    """GTSAM's Pose2.Logmap of poses (m, 3): the tangent (v_x, v_y, ω) whose exponential they are."""
+    p = np.asarray(poses, float).reshape(-1, 3)
+    w = p[:, 2]
+    c1, s = np.cos(w) - 1.0, np.sin(w)
+    # R(π/2) (Rᵀ t - t), scaled by ω / det with det = (c - 1)² + s²
+    ux = c1 * p[:, 0] + s * p[:, 1]                 # (Rᵀ t - t) x: c x + s y - x
+    uy = -s * p[:, 0] + c1 * p[:, 1]                # (Rᵀ t - t) y: -s x + c y - y
+    det = c1 * c1 + s * s
+    small = np.abs(w) < 1e-10
+    scale = np.where(small, 0.0, w / np.where(small, 1.0, det))
+    vx = np.where(small, p[:, 0], -scale * uy)
+    vy = np.where(small, p[:, 1], scale * ux)
+    return np.column_stack([vx, vy, w])
+
+
+def chi2_at(constraints: list[Constraint], poses: np.ndarray) -> np.ndarray:
+    """(m,) squared Mahalanobis residual of each constraint at keyframe poses (n, 3): eᵀ Λ e with
+    e = Logmap(z⁻¹ (x_i⁻¹ x_j)), as GTSAM's BetweenFactorPose2 defines its error."""
+    if not constraints:
+        return np.zeros(0)
+    i = np.array([c.i for c in constraints])
+    j = np.array([c.j for c in constraints])
+    z = np.array([c.measurement for c in constraints])
+    info = np.array([c.information for c in constraints])
+    e = pose2_logmap(between(z, between(poses[i], poses[j])))
+    return np.einsum("mi,mij,mj->m", e, info, e)
+
+
+def _adjoint(pose) -> np.ndarray:
+    """Pose2 adjoint (3, 3): T Exp(ξ) = Exp(Ad_T ξ) T, tangent (x, y, θ)."""
+    x, y, th = pose
+    c, s = np.cos(th), np.sin(th)
+    return np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])
+
+
+def fold_chain(measurements: np.ndarray, covariances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One edge for a chain of relative poses (m, 3) with covariances (m, 3, 3) in the tangent at
+    each measurement: the composed pose and its covariance at it (Σ ← Ad(z⁻¹) Σ Ad(z⁻¹)ᵀ + Σ_z)."""
+    total, cov = measurements[0].copy(), covariances[0].copy()
+    for z, c in zip(measurements[1:], covariances[1:]):
+        ad = np.linalg.inv(_adjoint(z))
+        cov = ad @ cov @ ad.T + c
+        total = compose(total, z)
+    return total, 0.5 * (cov + cov.T)
+
+
+def _inverse_psd(m: np.ndarray) -> np.ndarray:
+    evals, evecs = np.linalg.eigh(0.5 * (m + m.T))
+    return (evecs / np.maximum(evals, 1e-12)) @ evecs.T
+
+
+def loop_inliers(poses: np.ndarray, prior: tuple[np.ndarray, np.ndarray], known: list[Constraint],
+                 loops: list[Constraint], inlier_chi2: float) -> tuple[np.ndarray, np.ndarray]:
+    """GNC's verdict on each loop, and the poses it reached.
+
+    poses (n, 3) the current estimate, the start; prior (pose (3,), sigmas (3,)) on keyframe 0;
+    known: sequential edges (i, i + 1), one per keyframe, and other known inliers; loops: the
+    candidates. A loop whose residual at GNC's optimum stays beyond ``inlier_chi2`` (weight
+    < 0.5) is an outlier. Returns (inlier (len(loops),) bool, poses (n, 3)): GNC's optimum at
+    the keyframes it kept, the others carried along rigidly with the keyframe before them.
+    """
+    n = poses.shape[0]
+    chain = {c.i: c for c in known if c.j == c.i + 1}
+    other = [c for c in known if c.j != c.i + 1]
+    touched = {0, n - 1}
+    for c in other + loops:
+        touched.update((c.i, c.j))
+    kept = sorted(touched)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*map(float, prior[0])),
+                                     gtsam.noiseModel.Diagonal.Sigmas(np.asarray(prior[1], float))))
+    known_indices = [0]
+    for a, b in zip(kept[:-1], kept[1:]):
+        links = [chain[k] for k in range(a, b)]
+        z, cov = fold_chain(np.array([c.measurement for c in links]),
+                            np.array([_inverse_psd(c.information) for c in links]))
+        graph.add(_between(a, b, z, _inverse_psd(cov)))
+        known_indices.append(graph.size() - 1)
+    for c in other:
+        graph.add(_between(c.i, c.j, c.measurement, c.information))
+        known_indices.append(graph.size() - 1)
+    first_loop = graph.size()
+    for c in loops:
+        graph.add(_between(c.i, c.j, c.measurement, c.information))
+    start = gtsam.Values()
+    for k in kept:
+        start.insert(X(k), gtsam.Pose2(*map(float, poses[k])))
+    params = gtsam.GncLMParams()
+    params.setLossType(gtsam.GncLossType.TLS)
+    params.setKnownInliers(known_indices)
+    gnc = gtsam.GncLMOptimizer(graph, start, params)
+    gnc.setInlierCostThresholds(0.5 * inlier_chi2)         # a factor's error is half its chi2
+    result = gnc.optimize()
+    inlier = np.asarray(gnc.getWeights())[first_loop:] >= 0.5
+    # Every keyframe moved with the kept keyframe before it
+    moved = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(k)) for k in kept)])
+    anchor = np.searchsorted(kept, np.arange(n), side="right") - 1
+    out = compose(moved[anchor], between(poses[np.asarray(kept)][anchor], poses))
+    return inlier, out
+
+
+def _between(i: int, j: int, measurement, information) -> gtsam.BetweenFactorPose2:
+    info = np.asarray(information, float)
+    return gtsam.BetweenFactorPose2(X(i), X(j), gtsam.Pose2(*map(float, measurement)),
+                                    gtsam.noiseModel.Gaussian.Information(0.5 * (info + info.T)))

@@ -1,0 +1,105 @@
+"""The loop search of a session: at each keyframe, propose an old keyframe, verify, gate, add.
+
+graph.loops decides (candidates, verification by scan matching, gates); this room applies its
+decisions to the pose graph: robust loop factors, a batch re-optimisation when a loop moves the
+estimate far, and -- paced -- the retraction of loops the rest of the graph contradicts.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from frontends.odometry import start_to_end_frame
+from frontends.pose2d import wrap_angle
+from graph.backend import PoseGraph
+from graph.config import LoopClosure
+from graph.keyframes import KeyframeTrack
+from graph.local_matching import inverse_psd
+from graph.loops import LoopCloser
+
+
+class LoopSearch:
+    """Owns the loop closer and the pacing of retractions; reads the keyframe track, writes the graph."""
+
+    # A search reads every keyframe's estimate, which iSAM2 hands over as an O(n) copy: it is read
+    # in full this often, and in between only the newest keyframes are read (older estimates move
+    # when a loop lands, and then the copy is read afresh)
+    POSES_REFRESH_KEYFRAMES = 10
+
+    def __init__(self, cfg: LoopClosure, icp, covariance_inflation: float, graph: PoseGraph, track: KeyframeTrack):
+        self.cfg = cfg
+        self.closer = LoopCloser(cfg, icp, covariance_inflation)
+        self._graph = graph
+        self._track = track
+        self._poses: np.ndarray | None = None
+        self._poses_read_at = 0
+        self._examined_conflicts: set[tuple[int, int]] = set()   # loops in conflict that GNC kept
+        self._last_retraction = 0          # keyframe count at the last look (the first waits retract_every too)
+        self.seconds = {"loop_search": 0.0, "optimisation": 0.0}
+
+    def estimate_moved(self) -> None:
+        """Something other than a loop moved old keyframes (a batch, spots, refinement)."""
+        self._poses = None
+
+    def keyframe(self, k: int, points_base: np.ndarray) -> None:
+        """Keyframe k (its points (m, 2), base frame) is in the graph: look for a loop and close it."""
+        t0 = time.perf_counter()
+        track = self._track
+        poses = self._search_poses()
+        j = self.closer.propose(k, poses, track.path_m, track.drift_var)
+        found = None
+        if j is not None:
+            job = self.closer.prepare(j, k, poses, track.chain, track.drift_var, track.scans, points_base)
+            if job is not None:
+                found = self.closer.finish(job, self.closer.verifier.run(job))
+        loops = self.closer.gate(found, poses, track.drift_var) if found is not None else []
+        self.seconds["loop_search"] += time.perf_counter() - t0
+        if loops:
+            self._add(loops)
+
+    def _add(self, loops) -> None:
+        t0 = time.perf_counter()
+        self._poses = None
+        big = False
+        for m in loops:
+            info = inverse_psd(start_to_end_frame(m.measurement, m.covariance))
+            self._graph.add_between(m.j, m.k, m.measurement, info, "loop", robust=True)
+            err = m.measurement - m.guess
+            big |= bool(np.hypot(err[0], err[1]) > self.cfg.batch_after_m
+                        or abs(wrap_angle(err[2])) > self.cfg.batch_after_rad)
+        if big:
+            self._graph.reoptimise_batch()
+        else:
+            self._graph.update(extra_iterations=2)
+        self.retract_contradicted()
+        self.seconds["optimisation"] += time.perf_counter() - t0
+
+    def retract_contradicted(self, paced: bool = True) -> None:
+        """A loop newly outside the gate at the optimum is a conflict: let GNC say which loops are wrong.
+
+        Paced to one look per ``loop_closure.retract_every`` keyframes while mapping (a conflict
+        waits for the next look, or for the session to settle)."""
+        cfg = self.cfg
+        n = len(self._track)
+        if not cfg.retract_outliers or (paced and n - self._last_retraction < cfg.retract_every):
+            return
+        conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > cfg.gate_chi2}
+        if conflicts <= self._examined_conflicts:
+            return
+        self._last_retraction = n
+        self._poses = None
+        removed, reinstated = self._graph.retract_outlier_loops(cfg.gate_chi2)
+        self.closer.retracted(removed, reinstated)
+        self._examined_conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > cfg.gate_chi2}
+
+    def _search_poses(self) -> np.ndarray:
+        """(n, 3) keyframe estimates for proposing and preparing a search."""
+        cache, n = self._poses, len(self._track)
+        if cache is None or n - self._poses_read_at >= self.POSES_REFRESH_KEYFRAMES:
+            cache = self._graph.poses()
+            self._poses_read_at = n
+        elif cache.shape[0] < n:
+            cache = np.vstack([cache, [self._graph.pose(k) for k in range(cache.shape[0], n)]])
+        self._poses = cache
+        return cache
