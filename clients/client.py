@@ -8,13 +8,15 @@
 
 Refusals (4xx) raise :class:`ClientError` carrying the server's problem body.
 Requests that are safe to repeat (GET, DELETE, batches — a batch id makes a
-batch idempotent — and flush) are retried with exponential backoff on
-connection errors and 5xx replies, so a client rides through a server restart.
+batch idempotent —, session creation — sent with an ``Idempotency-Key`` — and
+flush) are retried with exponential backoff on connection errors and 5xx
+replies, so a client rides through a server restart.
 """
 from __future__ import annotations
 
 import logging
 import time
+import uuid
 from typing import Any, Iterable, Mapping
 
 import httpx
@@ -92,14 +94,20 @@ class CairnClient:
         return self._request("GET", "/healthz").json()
 
     # -- sessions --------------------------------------------------------------
-    def create_session(self, name: str | None = None, config: Mapping[str, Any] | None = None) -> dict:
-        """Create a session; returns its description (``id``, ``name``, ...)."""
+    def create_session(self, name: str | None = None, config: Mapping[str, Any] | None = None,
+                       idempotency_key: str | None = None) -> dict:
+        """Create a session; returns its description (``id``, ``name``, ...).
+
+        Every attempt carries one ``Idempotency-Key`` (``idempotency_key``, or a fresh random one), so the
+        request is retried like the safe ones: a retry after a lost reply gets the session the first
+        attempt made, never a second."""
         body: dict[str, Any] = {}
         if name is not None:
             body["name"] = name
         if config is not None:
             body["config"] = dict(config)
-        return self._request("POST", "/v1/sessions", json=body, idempotent=False).json()
+        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+        return self._request("POST", "/v1/sessions", json=body, headers=headers).json()
 
     def list_sessions(self) -> list[dict]:
         return self._request("GET", "/v1/sessions").json()["sessions"]

@@ -104,3 +104,57 @@ class SessionBacklogged(ServiceError):
     """The session's worker is ``max_pending_batches`` behind: retry after a while."""
 
     status, title, slug = 429, "Session backlogged", "session-backlogged"
+
+
+class UnsupportedMediaType(ServiceError):
+    """A request body that does not say it is JSON (Content-Type application/json)."""
+
+    status, title, slug = 415, "Body must be JSON", "unsupported-media-type"
+
+
+class BodyNotJson(ServiceError):
+    """The body does not parse as JSON."""
+
+    title, slug = "Body is not JSON", "body-not-json"
+
+
+class BodyTooDeep(ServiceError):
+    """The body is JSON nested deeper than the parser goes."""
+
+    title, slug = "Body nested too deeply", "body-too-deep"
+
+
+class StorageFull(ServiceError):
+    """The store cannot grow: the disk is full, or the store is at CAIRN_MAX_STORE_BYTES."""
+
+    status, title, slug = 507, "Storage full", "storage-full"
+
+
+class StorageUnavailable(ServiceError):
+    """The store failed to write (an I/O error): nothing was stored; retry later."""
+
+    status, title, slug = 503, "Storage unavailable", "storage-unavailable"
+
+
+class ServiceFull(ServiceError):
+    """The service holds CAIRN_MAX_SESSIONS live sessions, every key together."""
+
+    status, title, slug = 503, "Service full", "service-full"
+
+
+class BadIdempotencyKey(ServiceError):
+    """An Idempotency-Key header that is not 1-255 visible ASCII characters."""
+
+    title, slug = "Bad Idempotency-Key", "bad-idempotency-key"
+
+
+class IdempotencyKeyReused(ServiceError):
+    """An Idempotency-Key already names a request with another body (draft-ietf-httpapi-idempotency-key-header)."""
+
+    status, title, slug = 422, "Idempotency-Key reused with another request", "idempotency-key-reused"
+
+
+class LocalizeBusy(ServiceError):
+    """CAIRN_GLOBAL_LOCALIZE_CONCURRENCY global localisations are running: retry after a while."""
+
+    status, title, slug = 503, "Global localisation busy", "localize-busy"

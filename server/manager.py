@@ -3,6 +3,9 @@
 At start-up every non-deleted session is recreated and its worker replays the
 session's whole log, so a restart (even after SIGKILL) gives back every
 acknowledged measurement and, the pipeline being deterministic, the same estimate.
+That replay is not a backlog: the pending-batches limit counts only batches accepted
+since the start, and a batch the store already holds is acknowledged again (as a
+duplicate) before any limit is checked.
 """
 from __future__ import annotations
 
@@ -13,7 +16,14 @@ import uuid
 from typing import Any
 
 from graph.config import SessionConfig
-from server.errors import SessionBacklogged, SessionLimit, UnknownSession
+from server.errors import (
+    FieldError,
+    IdempotencyKeyReused,
+    ServiceFull,
+    SessionBacklogged,
+    SessionLimit,
+    UnknownSession,
+)
 from server.map_store import LocalisationMaps, localisation_factory
 from server.metrics import Metrics
 from server.schemas import BatchIn
@@ -33,16 +43,19 @@ class SessionManager:
     """Creates, finds and deletes sessions; routes accepted batches to their worker.
 
     max_sessions_per_key : live sessions one owner may hold (None: no limit)
-    max_pending_batches  : accepted but unprocessed batches one session may hold (None: no limit)
+    max_sessions         : live sessions in all, every owner together (None: no limit)
+    max_pending_batches  : batches one session accepted since start-up and has not processed (None: no limit)
     compute_slots        : workers applying batches at once (None: no limit)
     """
 
     def __init__(self, store: Store, pipeline_factory: PipelineFactory = default_pipeline,
                  max_sessions_per_key: int | None = None, max_pending_batches: int | None = None,
-                 metrics: Metrics | None = None, compute_slots: int | None = None):
+                 metrics: Metrics | None = None, compute_slots: int | None = None,
+                 max_sessions: int | None = None):
         self.store = store
         self._factory = pipeline_factory
-        self._max_sessions = max_sessions_per_key
+        self._max_sessions_per_key = max_sessions_per_key
+        self._max_sessions = max_sessions
         self._max_pending = max_pending_batches
         self.metrics = metrics or Metrics()
         # Workers computing at once (None: no limit); see server.worker
@@ -68,30 +81,67 @@ class SessionManager:
         self.store.close()
 
     # -- sessions --------------------------------------------------------------
-    def create(self, name: str | None, config: SessionConfig | None, owner: str | None = None) -> SessionRecord:
-        """A new session belonging to ``owner`` (a hashed API key; None in open mode)."""
+    def create(self, name: str | None, config: SessionConfig | None, owner: str | None = None,
+               idempotency_key: str | None = None, request_digest: str | None = None) -> SessionRecord:
+        """A new session belonging to ``owner`` (a hashed API key; None in open mode).
+
+        With ``idempotency_key``: the session this owner already created with that key and the same
+        ``request_digest``, if it is live, else a new one remembering both (see :meth:`created_with`)."""
         session_id = new_session_id()
         config = config or SessionConfig()
         with self._create_lock:
-            if self._max_sessions is not None:
-                with self._lock:
-                    held = sum(1 for o in self._owners.values() if o == owner)
-                if held >= self._max_sessions:
-                    raise SessionLimit(
-                        f"this key holds {held} live sessions, the most allowed (CAIRN_MAX_SESSIONS_PER_KEY); "
-                        "delete one to create another", [])
+            if idempotency_key is not None:
+                existing = self.created_with(owner, idempotency_key, request_digest)
+                if existing is not None:
+                    return existing
+            with self._lock:
+                held = sum(1 for o in self._owners.values() if o == owner)
+                total = len(self._owners)
+            if self._max_sessions_per_key is not None and held >= self._max_sessions_per_key:
+                raise SessionLimit(
+                    f"this key holds {held} live sessions, the most allowed (CAIRN_MAX_SESSIONS_PER_KEY); "
+                    "delete one to create another", [])
+            if self._max_sessions is not None and total >= self._max_sessions:
+                raise ServiceFull(
+                    f"the service holds {total} live sessions, the most it takes (CAIRN_MAX_SESSIONS); "
+                    "a place frees when a session is deleted", [])
             record = self.store.create_session(session_id, name or session_id, config.model_dump(mode="json"),
-                                               owner=owner)
+                                               owner=owner, idempotency_key=idempotency_key,
+                                               request_digest=request_digest)
             self._spawn(record)
+        return record
+
+    def created_with(self, owner: str | None, idempotency_key: str, request_digest: str | None) -> SessionRecord | None:
+        """The live session ``owner`` created with ``idempotency_key``; IdempotencyKeyReused if that request
+        had another body (``request_digest``)."""
+        record = self.store.session_by_idempotency_key(owner, idempotency_key)
+        if record is None or not self._has_worker(record.id):
+            return None
+        if record.request_digest != request_digest:
+            raise IdempotencyKeyReused(
+                f"Idempotency-Key {idempotency_key!r} already created session {record.id!r} with another request "
+                "body; use a new key for a new request",
+                [FieldError("Idempotency-Key", "already used for a request with another body")])
         return record
 
     def get(self, session_id: str) -> SessionRecord:
         return self.store.get_session(session_id)
 
     def list(self, owner: str | None = None, all_owners: bool = True) -> list[SessionRecord]:
-        """Every live session, or with ``all_owners=False`` only those of ``owner``."""
-        records = self.store.list_sessions()
+        """Every live session, or with ``all_owners=False`` only those of ``owner`` (a session being deleted is
+        not listed: its worker is gone, its rows go next)."""
+        records = [r for r in self.store.list_sessions() if self._has_worker(r.id)]
         return records if all_owners else [r for r in records if r.owner == owner]
+
+    def statuses(self, records: list[SessionRecord]) -> list[tuple[SessionRecord, dict[str, Any]]]:
+        """Each record with its status, leaving out those deleted meanwhile."""
+        out = []
+        for record in records:
+            try:
+                out.append((record, self.status(record)))
+            except UnknownSession:
+                continue
+        return out
 
     def owned_by(self, session_id: str, owner: str) -> bool:
         """True if the live session ``session_id`` belongs to ``owner`` (compared in constant time)."""
@@ -133,16 +183,24 @@ class SessionManager:
 
     # -- measurements ----------------------------------------------------------
     def append(self, session_id: str, batch: BatchIn) -> AppendResult:
-        """Durably append, then wake the worker. Returns only after the commit."""
+        """Durably append, then wake the worker. Returns only after the commit.
+
+        A batch already stored is acknowledged again (duplicate) whatever the backlog; the backlog
+        limit counts batches accepted since start-up only (replaying the stored log is not a backlog)."""
         worker = self.worker(session_id)
-        pending = worker.pending_batches
-        if self._max_pending is not None and pending >= self._max_pending:
+        payload = batch.payload()
+        backlog = worker.backlog_batches
+        if self._max_pending is not None and backlog >= self._max_pending:
+            stored = self.store.stored_batch(session_id, batch.batch_id, payload)
+            if stored is not None:
+                self.metrics.inc("batches_duplicate")
+                return stored
             self.metrics.inc("batches_backlogged")
             raise SessionBacklogged(
-                f"the session has {pending} batches waiting to be processed, the most allowed "
-                "(CAIRN_MAX_PENDING_BATCHES); retry after Retry-After seconds", [],
+                f"the session has {backlog} batches accepted since start-up waiting to be processed, the most "
+                "allowed (CAIRN_MAX_PENDING_BATCHES); retry after Retry-After seconds", [],
                 headers={"Retry-After": "1"})
-        result = self.store.append_batch(session_id, batch.batch_id, batch.payload())
+        result = self.store.append_batch(session_id, batch.batch_id, payload)
         if result.duplicate:
             self.metrics.inc("batches_duplicate")
         else:
@@ -156,6 +214,10 @@ class SessionManager:
         with self._lock:
             workers = list(self._workers.values())
         return [w.pending_batches for w in workers]
+
+    def _has_worker(self, session_id: str) -> bool:
+        with self._lock:
+            return session_id in self._workers
 
     def _spawn(self, record: SessionRecord) -> None:
         factory = localisation_factory(self.localisation_maps, self._factory)

@@ -9,6 +9,9 @@ from graph.config import Pose2DConfig
 from server.schemas import MapSourceIn, ScanIn  # noqa: F401  (MapSourceIn: used with SessionCreate)
 
 
+MAX_SEGMENTS = 10_000   # wall segments of one map: each map-scan ray is cast against all of them
+
+
 class _In(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -21,7 +24,9 @@ class MapUpload(_In):
     yaml: str = Field(max_length=10_000, description="map_server YAML: resolution (m/pixel), origin [x, y, yaw], "
                                                      "optional negate, occupied_thresh, free_thresh, mode")
     segments: list[tuple[float, float, float, float]] | None = Field(
-        None, description="optional wall segments [x0, y0, x1, y1], map frame, m: map-scans are cast into them")
+        None, max_length=MAX_SEGMENTS,
+        description="optional wall segments [x0, y0, x1, y1], map frame, m (each end within 1e6 m of the origin): "
+                    "map-scans are cast into them")
 
 
 class MapPublic(BaseModel):

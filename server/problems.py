@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from frontends.errors import CairnError
-from server.errors import FieldError, ServiceError
+from server.errors import BodyNotJson, FieldError, ServiceError
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,11 @@ def _validation_reason(error: dict) -> str:
 
 
 async def _on_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    undecodable = [e for e in exc.errors() if e.get("type") == "json_invalid"]
+    if undecodable:   # FastAPI's own body parsing: say what server.bodies says
+        reason = (undecodable[0].get("ctx") or {}).get("error", "JSON decode error")
+        return problem_response(400, BodyNotJson.title, f"body is not JSON: {reason}", BodyNotJson.slug,
+                                [FieldError("body", f"not JSON: {reason}")])
     errors = [FieldError(field_path(e.get("loc", ())), _validation_reason(e)) for e in exc.errors()]
     return problem_response(422, "Invalid request", "the request does not match the schema",
                             "validation-error", errors)

@@ -7,6 +7,7 @@ against :class:`server.settings.Settings`.
 """
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any
 
 import numpy as np
@@ -254,6 +255,17 @@ def spot_errors(batch: BatchIn, rig: SpotRig) -> list[FieldError]:
         except SpotError as exc:
             errors.append(FieldError(f"spots[{k}].{_SPOT_FIELDS.get(exc.field, exc.field)}", exc.reason))
     return errors
+
+
+def angular_step_error(scan: ScanIn, prefix: str, max_beams: int) -> FieldError | None:
+    """An ``angle_increment`` finer than 2π / ``max_beams``: a full turn at that step would be more beams than a
+    scan may have, and a matcher that lays a scan on its panoramic grid (X1SMSM) would make that many."""
+    finest_rad = 2 * math.pi / max_beams
+    if abs(scan.angle_increment) < finest_rad:
+        return FieldError(f"{prefix}.angle_increment",
+                          f"{scan.angle_increment!r} rad is finer than 2π / {max_beams} = {finest_rad:.4g} rad "
+                          "(a full turn at most CAIRN_MAX_BEAMS_PER_SCAN beams)")
+    return None
 
 
 def check_batch_limits(batch: BatchIn, settings: Settings) -> None:

@@ -12,10 +12,14 @@ What each protects:
 - ``max_scans_per_batch``, ``max_beams_per_scan``, ``max_odometry_per_batch``: one
   batch's validation and processing cost.
 - ``max_sessions_per_key``: memory and threads (each session holds a pipeline and a
-  worker thread); 422 beyond, until a session is deleted.
+  worker thread); 422 beyond, until a session is deleted. ``max_sessions``: the same
+  for the whole service, every key together (503 beyond), so many keys cannot add up
+  to more sessions than the host holds.
 - ``max_pending_batches``: how far a session's worker may fall behind its robot;
   429 with Retry-After beyond, so a client that posts faster than its session is
-  processed slows down instead of growing the backlog without bound.
+  processed slows down instead of growing the backlog without bound. Only batches
+  accepted since the service started count: replaying the stored log after a restart
+  is not a backlog, and a batch already stored is acknowledged again before the check.
 - ``limit_concurrency``: requests in flight at once (503 beyond); a connection counts
   only while a request of it is being answered. ``request_head_timeout_s``: a
   connection whose request head is not complete this long after it opened (or after
@@ -28,6 +32,12 @@ What each protects:
   so neither can take the threads that serve batch POSTs.
 - ``compute_concurrency``: session workers computing at once; with many sessions
   busy, more would only add threads contending for the GIL with the request path.
+- ``global_localize_concurrency``, ``max_global_localize_rays``: global localisation
+  (``/localize`` without a pose) casts a map-scan for every hypothesis over the map;
+  its estimated rays are bounded (422 beyond) and only this many run at once (503
+  with Retry-After beyond), so it cannot take the CPU the batch POSTs need.
+- ``max_store_bytes``: the store file's size (507 beyond, as when the disk is full);
+  none: the disk's free space.
 """
 from __future__ import annotations
 
@@ -79,8 +89,9 @@ class Settings(BaseSettings):
     flush_timeout_s: float = Field(300.0, gt=0, description="default and largest wait of POST .../flush, s")
     max_sessions_per_key: int = Field(100, gt=0, description="live sessions one API key may hold (422 beyond); "
                                                              "in open mode, sessions in all")
-    max_pending_batches: int = Field(1000, gt=0, description="accepted but unprocessed batches of one session "
-                                                             "(429 with Retry-After beyond)")
+    max_sessions: int = Field(256, gt=0, description="live sessions in all, every key together (503 beyond)")
+    max_pending_batches: int = Field(1000, gt=0, description="batches accepted since start-up and not yet processed, "
+                                                             "per session (429 with Retry-After beyond)")
     limit_concurrency: int = Field(256, gt=0, description="requests in flight at once (503 beyond); idle "
                                                           "connections do not count")
     request_head_timeout_s: float = Field(5.0, gt=0, description="a connection's request head must be complete "
@@ -93,6 +104,12 @@ class Settings(BaseSettings):
     flush_concurrency: int = Field(64, gt=0, description="flush requests waiting at once (others wait their turn)")
     compute_concurrency: int = Field(1, gt=0, description="session workers applying batches at once, whatever the "
                                                           "number of sessions (others wait their turn)")
+    global_localize_concurrency: int = Field(1, gt=0, description="global localisations (/localize without a "
+                                                                  "pose) at once (503 with Retry-After beyond)")
+    max_global_localize_rays: int = Field(30_000_000, gt=0, description="estimated map-scan rays of one global "
+                                                                         "localisation (422 beyond)")
+    max_store_bytes: int | None = Field(None, gt=0, description="largest store file, bytes (507 beyond); "
+                                                                "none: the disk's free space")
 
     @field_validator("api_keys")
     @classmethod

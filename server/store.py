@@ -5,22 +5,51 @@ The log is the truth (DESIGN principle 1): a batch is acknowledged only after
 with ``synchronous=FULL``). Workers rebuild a session's graph by replaying its
 batches in ``seq`` order. :class:`Store` is the interface, so a networked
 database can replace :class:`SqliteStore` later.
+
+A write the disk cannot take is refused whole (:class:`StorageFull`, 507, when the
+disk or ``max_bytes`` is full; :class:`StorageUnavailable`, 503, on an I/O error), so
+nothing is acknowledged that is not stored. A file that is damaged (not SQLite,
+truncated, failing SQLite's ``quick_check``) is refused at open (:class:`StoreCorrupt`)
+and left as it is: the service must not start afresh over sessions it cannot read.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import sqlite3
 import threading
 import time
 from abc import ABC, abstractmethod
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from server.errors import BatchConflict, FieldError, OdometrySourceConflict, StaleStamp, UnknownMap, UnknownSession
+from frontends.errors import CairnError
+from server.errors import (
+    BatchConflict,
+    FieldError,
+    OdometrySourceConflict,
+    StaleStamp,
+    StorageFull,
+    StorageUnavailable,
+    UnknownMap,
+    UnknownSession,
+)
 
-SCHEMA_VERSION = 4          # 2: wheel and IMU streams; 3: session owner (hashed API key); 4: stored maps
+SCHEMA_VERSION = 5          # 2: wheel and IMU streams; 3: session owner (hashed API key); 4: stored maps;
+#                             5: sessions' idempotency keys
+# SQLite's primary result codes (the low byte of an extended code) that mean the write did not happen
+_SQLITE_IOERR, _SQLITE_FULL = 10, 13
+
+
+class StoreError(CairnError):
+    """The store cannot be opened or used."""
+
+
+class StoreCorrupt(StoreError):
+    """The store's file is not a readable SQLite database of the service (damaged, truncated, foreign)."""
 # Payload streams, each with its own "newer than the last accepted stamp" rule
 STREAMS = ("odometry", "scans", "wheels", "imu")
 
@@ -43,6 +72,8 @@ class SessionRecord:
     last_wheels_stamp: float | None = None
     last_imu_stamp: float | None = None
     owner: str | None = None    # SHA-256 (hex) of the API key that created it; None in open mode
+    idempotency_key: str | None = None   # the client's Idempotency-Key of the request that created it
+    request_digest: str | None = None    # sha256 of that request's body, to tell a retry from a reuse
 
     @property
     def odometry_source(self) -> str | None:
@@ -105,8 +136,16 @@ class Store(ABC):
 
     @abstractmethod
     def create_session(self, session_id: str, name: str, config: dict[str, Any],
-                       owner: str | None = None) -> SessionRecord:
-        """A new session; ``owner`` is the hashed API key it belongs to (None in open mode)."""
+                       owner: str | None = None, idempotency_key: str | None = None,
+                       request_digest: str | None = None) -> SessionRecord:
+        """A new session; ``owner`` is the hashed API key it belongs to (None in open mode).
+
+        ``idempotency_key`` (with the ``request_digest`` of the request) names the request that
+        created it: one live session per owner and key (see :meth:`session_by_idempotency_key`)."""
+
+    @abstractmethod
+    def session_by_idempotency_key(self, owner: str | None, idempotency_key: str) -> SessionRecord | None:
+        """The live session ``owner`` created with ``idempotency_key``, or None."""
 
     @abstractmethod
     def get_session(self, session_id: str) -> SessionRecord:
@@ -133,6 +172,11 @@ class Store(ABC):
         a payload must already be strictly increasing per stream (the schema
         checks that).
         """
+
+    @abstractmethod
+    def stored_batch(self, session_id: str, batch_id: str, payload: dict[str, Any]) -> AppendResult | None:
+        """What ``append_batch`` would answer for a batch already stored (duplicate=True), without writing;
+        None if ``batch_id`` is not stored; BatchConflict if it is, with other content."""
 
     @abstractmethod
     def batches_after(self, session_id: str, after_seq: int, limit: int = 64) -> list[BatchRecord]:
@@ -166,7 +210,9 @@ CREATE TABLE IF NOT EXISTS sessions (
     imu                 INTEGER NOT NULL DEFAULT 0,
     last_wheels_stamp   REAL,
     last_imu_stamp      REAL,
-    owner               TEXT
+    owner               TEXT,
+    idempotency_key     TEXT,
+    request_digest      TEXT
 );
 CREATE TABLE IF NOT EXISTS batches (
     session_id  TEXT NOT NULL REFERENCES sessions(id),
@@ -192,13 +238,17 @@ CREATE TABLE IF NOT EXISTS maps (
 );
 """
 
-_SESSION_COLUMNS = ("id, name, config, created, batches, odometry, scans, "
-                    "last_odometry_stamp, last_scan_stamp, wheels, imu, last_wheels_stamp, last_imu_stamp, owner")
+_SESSION_COLUMNS = ("id, name, config, created, batches, odometry, scans, last_odometry_stamp, last_scan_stamp, "
+                    "wheels, imu, last_wheels_stamp, last_imu_stamp, owner, idempotency_key, request_digest")
 # Columns schema 2 added; a version-1 file gets them on open
 _V2_COLUMNS = (("wheels", "INTEGER NOT NULL DEFAULT 0"), ("imu", "INTEGER NOT NULL DEFAULT 0"),
                ("last_wheels_stamp", "REAL"), ("last_imu_stamp", "REAL"))
 # Column schema 3 added: sessions of older files have no owner (open mode's sessions)
 _V3_COLUMNS = (("owner", "TEXT"),)
+# Columns schema 5 added, and the index that makes a key name one live session per owner
+_V5_COLUMNS = (("idempotency_key", "TEXT"), ("request_digest", "TEXT"))
+_V5_INDEX = ("CREATE UNIQUE INDEX IF NOT EXISTS sessions_by_idempotency_key ON sessions "
+             "(COALESCE(owner, ''), idempotency_key) WHERE idempotency_key IS NOT NULL AND deleted = 0")
 
 
 class SqliteStore(Store):
@@ -206,34 +256,55 @@ class SqliteStore(Store):
 
     One connection guarded by a lock; writes are short transactions
     (``BEGIN IMMEDIATE``), so concurrent sessions serialise only on the commit.
+    ``max_bytes`` caps the file (SQLite's ``max_page_count``): beyond it writes are
+    refused as on a full disk. A new file is made complete beside its final name and
+    renamed into place, so a file at ``path`` is always one the store wrote in full.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, max_bytes: int | None = None):
         self.path = Path(path)
+        self.max_bytes = max_bytes
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False, timeout=30.0)
-        self._db.execute("PRAGMA journal_mode=WAL")
+        if not self.path.exists():
+            _create_file(self.path)
+        self._db = _open_checked(self.path)
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
+        if max_bytes is not None:
+            page_bytes = self._db.execute("PRAGMA page_size").fetchone()[0]
+            self._db.execute(f"PRAGMA max_page_count={max(int(max_bytes) // page_bytes, 1)}")
+        with self._lock, self._writing("the store's schema"):
+            _migrate(self._db)
+
+    def durability(self) -> dict[str, str]:
+        """The journal mode and sync level SQLite reports for this store's connection (wal, full)."""
         with self._lock:
-            self._db.executescript(_DDL)
-            present = {row[1] for row in self._db.execute("PRAGMA table_info(sessions)")}
-            for name, decl in _V2_COLUMNS + _V3_COLUMNS:
-                if name not in present:
-                    self._db.execute(f"ALTER TABLE sessions ADD COLUMN {name} {decl}")
-            self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+            journal = self._db.execute("PRAGMA journal_mode").fetchone()[0]
+            sync = self._db.execute("PRAGMA synchronous").fetchone()[0]
+        return {"journal_mode": str(journal).lower(),
+                "synchronous": {0: "off", 1: "normal", 2: "full", 3: "extra"}.get(sync, str(sync))}
 
     # -- sessions -------------------------------------------------------------
     def create_session(self, session_id: str, name: str, config: dict[str, Any],
-                       owner: str | None = None) -> SessionRecord:
+                       owner: str | None = None, idempotency_key: str | None = None,
+                       request_digest: str | None = None) -> SessionRecord:
         created = time.time()
-        with self._lock:
+        with self._lock, self._writing("the session"):
             self._db.execute(
-                "INSERT INTO sessions (id, name, config, created, owner) VALUES (?, ?, ?, ?, ?)",
-                (session_id, name, _canonical_json(config), created, owner),
+                "INSERT INTO sessions (id, name, config, created, owner, idempotency_key, request_digest)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (session_id, name, _canonical_json(config), created, owner, idempotency_key, request_digest),
             )
-        return SessionRecord(id=session_id, name=name, config=config, created=created, owner=owner)
+        return SessionRecord(id=session_id, name=name, config=config, created=created, owner=owner,
+                             idempotency_key=idempotency_key, request_digest=request_digest)
+
+    def session_by_idempotency_key(self, owner: str | None, idempotency_key: str) -> SessionRecord | None:
+        with self._lock:
+            row = self._db.execute(
+                f"SELECT {_SESSION_COLUMNS} FROM sessions WHERE COALESCE(owner, '') = ? AND idempotency_key = ?"
+                " AND deleted = 0", (owner or "", idempotency_key)).fetchone()
+        return None if row is None else _session_from_row(row)
 
     def get_session(self, session_id: str) -> SessionRecord:
         with self._lock:
@@ -252,7 +323,7 @@ class SqliteStore(Store):
         return [_session_from_row(r) for r in rows]
 
     def delete_session(self, session_id: str) -> None:
-        with self._lock, self._transaction():
+        with self._lock, self._writing("the deletion"), self._transaction():
             cur = self._db.execute("UPDATE sessions SET deleted = 1 WHERE id = ? AND deleted = 0", (session_id,))
             if cur.rowcount == 0:
                 raise UnknownSession(session_id)
@@ -264,7 +335,7 @@ class SqliteStore(Store):
         digest = hashlib.sha256(text.encode()).hexdigest()
         odometry, scans = payload.get("odometry", []), payload.get("scans", [])
         wheels, imu = payload.get("wheels", []), payload.get("imu", [])
-        with self._lock, self._transaction():
+        with self._lock, self._writing("the batch"), self._transaction():
             session = self._db.execute(
                 "SELECT last_odometry_stamp, last_scan_stamp, last_wheels_stamp, last_imu_stamp,"
                 " odometry, wheels + imu FROM sessions WHERE id = ? AND deleted = 0",
@@ -273,18 +344,9 @@ class SqliteStore(Store):
             if session is None:
                 raise UnknownSession(session_id)
             # Idempotence first: a retry is acknowledged even though its stamps are now old.
-            prior = self._db.execute(
-                "SELECT seq, digest, n_odometry, n_scans FROM batches WHERE session_id = ? AND batch_id = ?",
-                (session_id, batch_id),
-            ).fetchone()
+            prior = self._prior(session_id, batch_id, digest, payload)
             if prior is not None:
-                if prior[1] != digest:
-                    raise BatchConflict(
-                        f"batch_id {batch_id!r} was accepted as seq {prior[0]} with different content",
-                        [FieldError("batch_id", "already used for a batch with different content")],
-                    )
-                return AppendResult(seq=prior[0], duplicate=True, odometry=prior[2], scans=prior[3],
-                                    wheels=len(wheels), imu=len(imu))
+                return prior
             _check_one_odometry_source(payload, has_poses=session[4] > 0, has_wheels=session[5] > 0)
             for stream, last in zip(STREAMS, session[:4]):
                 _check_newer(payload.get(stream, []), last, stream)
@@ -310,8 +372,29 @@ class SqliteStore(Store):
         return AppendResult(seq=seq, duplicate=False, odometry=len(odometry), scans=len(scans),
                             wheels=len(wheels), imu=len(imu))
 
+    def stored_batch(self, session_id: str, batch_id: str, payload: dict[str, Any]) -> AppendResult | None:
+        with self._lock:
+            return self._prior(session_id, batch_id, batch_digest(payload), payload)
+
+    def _prior(self, session_id: str, batch_id: str, digest: str, payload: dict[str, Any]) -> AppendResult | None:
+        """The stored batch ``batch_id`` as a duplicate's AppendResult; BatchConflict if its digest differs."""
+        prior = self._db.execute(
+            "SELECT seq, digest, n_odometry, n_scans FROM batches WHERE session_id = ? AND batch_id = ?",
+            (session_id, batch_id),
+        ).fetchone()
+        if prior is None:
+            return None
+        if prior[1] != digest:
+            raise BatchConflict(
+                f"batch_id {batch_id!r} was accepted as seq {prior[0]} with different content",
+                [FieldError("batch_id", "already used for a batch with different content")],
+            )
+        return AppendResult(seq=prior[0], duplicate=True, odometry=prior[2], scans=prior[3],
+                            wheels=len(payload.get("wheels", [])), imu=len(payload.get("imu", [])))
+
     def batches_after(self, session_id: str, after_seq: int, limit: int = 64) -> list[BatchRecord]:
         with self._lock:
+
             rows = self._db.execute(
                 "SELECT session_id, seq, batch_id, payload, digest, received FROM batches"
                 " WHERE session_id = ? AND seq > ? ORDER BY seq LIMIT ?",
@@ -325,7 +408,7 @@ class SqliteStore(Store):
 
     # -- maps (schema 4; older files gain the table on open) ---------------------
     def create_map(self, record: MapRecord) -> MapRecord:
-        with self._lock:
+        with self._lock, self._writing("the map"):
             self._db.execute(
                 "INSERT INTO maps (id, name, created, pgm, yaml, segments, source, owner) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                 (record.id, record.name, record.created, record.pgm, record.yaml,
@@ -345,9 +428,28 @@ class SqliteStore(Store):
     def _transaction(self):
         return _Transaction(self._db)
 
+    @contextmanager
+    def _writing(self, what: str):
+        """Turn SQLite's "disk full" and I/O errors of a write into the service's 507 / 503 problems."""
+        try:
+            yield
+        except sqlite3.OperationalError as exc:
+            code = (getattr(exc, "sqlite_errorcode", 0) or 0) & 0xFF
+            if code == _SQLITE_FULL:
+                cap = (f"the store is at its cap of {self.max_bytes} bytes (CAIRN_MAX_STORE_BYTES)"
+                       if self.max_bytes is not None else "the disk is full")
+                raise StorageFull(f"{what} was not stored: {cap}; nothing was written. Retry once space is "
+                                  "freed (deleting sessions frees it)", [FieldError("body", "not stored")]) from exc
+            if code == _SQLITE_IOERR:
+                raise StorageUnavailable(f"{what} was not stored: the store's disk failed ({exc}); nothing was "
+                                         "written, retry later", [FieldError("body", "not stored")],
+                                         headers={"Retry-After": "1"}) from exc
+            raise
+
 
 class _Transaction:
-    """BEGIN IMMEDIATE ... COMMIT, rolled back if the block raises."""
+    """BEGIN IMMEDIATE ... COMMIT, rolled back if the block raises (unless SQLite already rolled it back,
+    as it does on a full disk)."""
 
     def __init__(self, db: sqlite3.Connection):
         self._db = db
@@ -356,8 +458,74 @@ class _Transaction:
         self._db.execute("BEGIN IMMEDIATE")
 
     def __exit__(self, exc_type, exc, tb):
-        self._db.execute("ROLLBACK" if exc_type else "COMMIT")
+        if exc_type is None:
+            self._db.execute("COMMIT")
+        elif self._db.in_transaction:
+            self._db.execute("ROLLBACK")
         return False
+
+
+def _create_file(path: Path) -> None:
+    """A new, empty store at ``path``: written beside it, fsynced, renamed into place (so never half made)."""
+    part = path.with_name(path.name + ".new")
+    for leftover in (part, part.with_name(part.name + "-wal"), part.with_name(part.name + "-shm")):
+        leftover.unlink(missing_ok=True)
+    db = sqlite3.connect(part, isolation_level=None)
+    try:
+        db.execute("PRAGMA journal_mode=WAL")
+        _migrate(db)
+    finally:
+        db.close()   # the last connection: its write-ahead log is checkpointed into the file and removed
+    _fsync(part)
+    os.replace(part, path)
+    _fsync(path.parent)   # the rename itself
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _open_checked(path: Path) -> sqlite3.Connection:
+    """A connection in WAL mode to the store at ``path``, after SQLite's quick_check; StoreCorrupt if damaged."""
+    def damaged(detail: str) -> StoreCorrupt:
+        return StoreCorrupt(
+            f"the store {path} is damaged ({detail}); it was left as it is. Restore it from a backup "
+            "(docs/operations.md, Durability), or move it away to start with an empty store")
+
+    if path.stat().st_size == 0:
+        raise damaged("the file is empty")
+    # mode=rw: never create a file SQLite cannot find (the store makes new files itself, see _create_file)
+    db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=rw", uri=True, isolation_level=None,
+                         check_same_thread=False, timeout=30.0)
+    try:
+        problems = [row[0] for row in db.execute("PRAGMA quick_check").fetchall()]
+        if problems != ["ok"]:
+            raise damaged("; ".join(map(str, problems[:3])))
+        db.execute("PRAGMA journal_mode=WAL")
+    except sqlite3.DatabaseError as exc:
+        db.close()
+        if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
+            raise StoreError(f"the store {path} is in use by another process ({exc})") from exc
+        raise damaged(str(exc)) from exc
+    except StoreCorrupt:
+        db.close()
+        raise
+    return db
+
+
+def _migrate(db: sqlite3.Connection) -> None:
+    """Create what is missing: the tables of a new file, the columns and index later schemas added."""
+    db.executescript(_DDL)
+    present = {row[1] for row in db.execute("PRAGMA table_info(sessions)")}
+    for name, decl in _V2_COLUMNS + _V3_COLUMNS + _V5_COLUMNS:
+        if name not in present:
+            db.execute(f"ALTER TABLE sessions ADD COLUMN {name} {decl}")
+    db.execute(_V5_INDEX)
+    db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
 
 def _check_newer(items: list[dict], last_stamp: float | None, stream: str) -> None:
@@ -387,4 +555,5 @@ def _session_from_row(row) -> SessionRecord:
         id=row[0], name=row[1], config=json.loads(row[2]), created=row[3], batches=row[4],
         odometry=row[5], scans=row[6], last_odometry_stamp=row[7], last_scan_stamp=row[8],
         wheels=row[9], imu=row[10], last_wheels_stamp=row[11], last_imu_stamp=row[12], owner=row[13],
+        idempotency_key=row[14], request_digest=row[15],
     )

@@ -138,6 +138,7 @@ class SessionWorker:
         self._factory = pipeline_factory
         self._cond = threading.Condition()
         self._accepted_seq = accepted_seq
+        self._replay_seq = accepted_seq   # the log stored before this worker started: replayed, not a backlog
         self._stopping = False
         self._settle_requested = False
         self._processed_seq = 0   # worker thread only; may run ahead of _published.seq
@@ -199,6 +200,12 @@ class SessionWorker:
     def pending_batches(self) -> int:
         """Batches accepted but not yet processed and published: this session's queue depth."""
         return max(self._accepted_seq - self._published.seq, 0)
+
+    @property
+    def backlog_batches(self) -> int:
+        """Batches accepted since this worker started and not yet processed: what the pending limit counts
+        (the stored log it replays on start-up is not a backlog)."""
+        return max(self._accepted_seq - max(self._published.seq, self._replay_seq), 0)
 
     @property
     def published(self) -> Published:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import io
 import json
 
 import httpx
@@ -177,10 +178,55 @@ def test_nan_and_infinity_are_refused(http, run, session, literal, path, field):
     assert counters(http, session) == before
 
 
-def test_malformed_json_is_refused(http, session):
-    resp = http.post(f"/v1/sessions/{session}/batches", content=b'{"batch_id": "x", "scans": [',
+@pytest.mark.parametrize("body", [b'{"batch_id": "x", "scans": [', b"hello", b"\xff\xfe{}", b""],
+                         ids=["truncated", "text", "not-utf8", "empty"])
+def test_a_body_that_is_not_json_is_400_saying_so(http, session, body):
+    before = counters(http, session)
+    resp = http.post(f"/v1/sessions/{session}/batches", content=body, headers={"content-type": "application/json"})
+    assert_problem(resp, 400, "body")
+    assert resp.json()["type"] == "/problems/body-not-json" and "body is not JSON" in resp.json()["detail"]
+    assert counters(http, session) == before
+
+
+@pytest.mark.parametrize("path", ["/v1/sessions", "/v1/maps", "/v1/sessions/{sid}/localize"])
+def test_other_bodies_that_are_not_json_are_400_too(http, session, path):
+    resp = http.post(path.format(sid=session), content=b"{'single': 'quotes'}",
                      headers={"content-type": "application/json"})
-    assert resp.status_code == 422 and resp.json()["errors"]
+    assert_problem(resp, 400, "body")
+    assert resp.json()["type"] == "/problems/body-not-json"
+
+
+@pytest.mark.parametrize("depth", [1000, 200_000])
+@pytest.mark.parametrize("path", ["/v1/sessions/{sid}/batches", "/v1/sessions", "/v1/maps",
+                                  "/v1/sessions/{sid}/localize"])
+def test_deeply_nested_json_is_a_4xx_problem(http, session, path, depth):
+    before = counters(http, session)
+    body = b'{"batch_id": "deep", "name": ' + b"[" * depth + b"]" * depth + b"}"
+    resp = http.post(path.format(sid=session), content=body, headers={"content-type": "application/json"})
+    assert_problem(resp, 400, "body")
+    assert resp.json()["type"] == "/problems/body-too-deep", resp.text
+    assert "Recursion" not in resp.text
+    assert counters(http, session) == before
+    assert http.get("/healthz").status_code == 200
+
+
+@pytest.mark.parametrize("content_type", ["text/plain", "application/x-www-form-urlencoded", "multipart/form-data",
+                                          None])
+def test_a_batch_must_say_it_is_json(http, run, session, content_type):
+    before = counters(http, session)
+    headers = {"content-type": content_type} if content_type else {}
+    resp = http.post(f"/v1/sessions/{session}/batches", content=json.dumps(good_batch(run)).encode(), headers=headers)
+    assert_problem(resp, 415, "Content-Type")
+    assert "application/json" in resp.json()["detail"]
+    assert counters(http, session) == before
+    created = http.post("/v1/sessions", content=b'{"name": "cross-site"}', headers=headers)
+    assert_problem(created, 415, "Content-Type")
+
+
+def test_json_with_a_charset_is_json(http, run, session):
+    resp = http.post(f"/v1/sessions/{session}/batches", content=json.dumps(good_batch(run, "charset")).encode(),
+                     headers={"content-type": "application/json; charset=utf-8"})
+    assert resp.status_code == 202, resp.text
 
 
 def test_too_many_beams_is_over_the_limit(http, run, session):
@@ -277,6 +323,31 @@ def test_ros_covariance_is_accepted(http, run, session):
     assert st["errors"] == 0 and st["odometry_processed"] == 20
 
 
+def test_a_retried_create_with_its_idempotency_key_gives_back_the_same_session(http):
+    key = "create-lab-robot-7-0001"
+    body = {"name": "idempotent", "config": {"fusion": "icp"}}
+    first = http.post("/v1/sessions", json=body, headers={"Idempotency-Key": key})
+    again = http.post("/v1/sessions", json=body, headers={"Idempotency-Key": key})
+    assert first.status_code == again.status_code == 201, again.text
+    assert again.json()["id"] == first.json()["id"] and again.headers["idempotent-replayed"] == "true"
+    assert "idempotent-replayed" not in first.headers
+    assert [s["name"] for s in http.get("/v1/sessions").json()["sessions"]].count("idempotent") == 1
+    # the key names this request: another body under it is refused, naming the header
+    other = http.post("/v1/sessions", json={"name": "something else"}, headers={"Idempotency-Key": key})
+    assert_problem(other, 422, "Idempotency-Key")
+    # once the session is deleted the key is free again
+    assert http.delete(f"/v1/sessions/{first.json()['id']}").status_code == 204
+    fresh = http.post("/v1/sessions", json=body, headers={"Idempotency-Key": key})
+    assert fresh.status_code == 201 and fresh.json()["id"] != first.json()["id"]
+    assert http.delete(f"/v1/sessions/{fresh.json()['id']}").status_code == 204
+
+
+@pytest.mark.parametrize("key", ["", "x" * 256, "tab\there"])
+def test_a_malformed_idempotency_key_is_refused(http, key):
+    resp = http.post("/v1/sessions", json={"name": "bad-key"}, headers={"Idempotency-Key": key})
+    assert_problem(resp, 400, "Idempotency-Key")
+
+
 def test_flush_timeout_is_504(http, run):
     sid = http.post("/v1/sessions").json()["id"]
     for batch in sim_batches(run, per_batch=5):
@@ -305,6 +376,57 @@ def test_map_products(http, run, session):
 
     head = http.head(f"/v1/sessions/{session}/map.png")
     assert head.status_code == 200 and head.headers["x-map-resolution"] and head.content == b""
+
+
+def _cells(xy: np.ndarray, origin_xy, resolution_m: float, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) in a north-up image of map-frame points (n, 2)."""
+    col = np.floor((xy[:, 0] - origin_xy[0]) / resolution_m).astype(int)
+    row = height - 1 - np.floor((xy[:, 1] - origin_xy[1]) / resolution_m).astype(int)
+    return row, col
+
+
+def test_map_shows_free_occupied_and_unknown_cells_apart(http, run):
+    """Free near-white (254), occupied black (0), unknown the grey 205 (graph.render): each where it belongs."""
+    from PIL import Image
+
+    sid = http.post("/v1/sessions", json={"name": "map-cells"}).json()["id"]
+    for batch in sim_batches(run, per_batch=10):
+        assert http.post(f"/v1/sessions/{sid}/batches", json=batch).status_code == 202
+    assert http.post(f"/v1/sessions/{sid}/flush").status_code == 200
+    png = http.get(f"/v1/sessions/{sid}/map.png")
+    image = np.asarray(Image.open(io.BytesIO(png.content)).convert("L"))
+    pgm = http.get(f"/v1/sessions/{sid}/map.pgm").content
+    origin = (float(png.headers["x-map-origin-x"]), float(png.headers["x-map-origin-y"]))
+    res = float(png.headers["x-map-resolution"])
+    h, w = image.shape
+    assert pgm.endswith(image.tobytes()), "map.pgm and map.png differ"
+    assert set(np.unique(image)) == {0, 205, 254}, np.unique(image)
+
+    # where the true beams went: their middles crossed free space, their ends hit walls,
+    # and a little beyond an end, behind the wall, nothing was seen
+    middles, ends, beyond = [], [], []
+    for pose, scan in zip(run.true_poses, run.scans):
+        r, a = scan.ranges[scan.valid], scan.angles[scan.valid] + pose[2]
+        direction = np.column_stack([np.cos(a), np.sin(a)])
+        middles.append(pose[:2] + 0.5 * r[:, None] * direction)
+        ends.append(pose[:2] + r[:, None] * direction)
+        beyond.append(pose[:2] + (r[:, None] + 0.2) * direction)
+    middles, ends, beyond = (np.concatenate(x) for x in (middles, ends, beyond))
+
+    rows, cols = _cells(middles, origin, res, h)
+    # (the map holds the keyframes' beams only, and a cell needs a few misses to read free: most, not all)
+    assert (image[rows, cols] == 254).mean() > 0.75, "free space is not white: is ray tracing on?"
+    assert (image[rows, cols] == 0).mean() < 0.01
+    rows, cols = _cells(ends, origin, res, h)
+    near = np.min([image[np.clip(rows + dr, 0, h - 1), np.clip(cols + dc, 0, w - 1)]
+                   for dr in (-1, 0, 1) for dc in (-1, 0, 1)], axis=0)
+    assert (near == 0).mean() > 0.85, "beam end points are not occupied (black)"
+    behind_outer_wall = beyond[:, 1] < -0.1       # the south wall y = 0 has nothing behind it
+    rows, cols = _cells(beyond[behind_outer_wall], origin, res, h)
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    assert inside.sum() > 20
+    assert (image[rows[inside], cols[inside]] == 205).mean() > 0.95, "unseen cells are not the unknown grey 205"
+    assert (image == 254).mean() > 0.05 and (image == 205).mean() > 0.1 and (image == 0).mean() > 0.003
 
 
 def test_tum_and_g2o_exports(http, run, session):

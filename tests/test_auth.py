@@ -6,15 +6,18 @@ backlog (429 + Retry-After), a body that arrives too slowly (408).
 from __future__ import annotations
 
 import asyncio
+import base64
 import sqlite3
 import threading
 
 import httpx
 import pytest
 from conftest import LiveServer
-from server_helpers import sim_batches, sim_run
+from localisation_helpers import floor_map_files
+from server_helpers import scan_json, sim_batches, sim_run
 
 from clients.client import CairnClient, ClientError
+from clients.sim import l_shaped_floor
 from server.errors import SessionBacklogged
 from server.limits import BodySizeLimit
 from server.manager import SessionManager
@@ -255,3 +258,65 @@ def test_a_body_slower_than_the_timeout_is_408():
     asyncio.run(asyncio.wait_for(limit(scope, receive, send), timeout=5))
     assert sent[0]["status"] == 408
     assert b"body-timeout" in sent[1]["body"]
+
+
+# -- stored maps and /localize across keys ---------------------------------------------------------
+def _make_room(client: httpx.Client, keep: str | None = None) -> None:
+    """Delete the key's sessions (but ``keep``): the tests above leave some, and the key may hold only MAX_SESSIONS."""
+    for s in client.get("/v1/sessions").json()["sessions"]:
+        if s["id"] != keep:
+            assert client.delete(f"/v1/sessions/{s['id']}").status_code == 204
+
+
+def test_another_keys_maps_and_localisation_sessions_are_404_like_unknown_ones(server):
+    run = sim_run(10)
+    pgm, yaml = floor_map_files(l_shaped_floor().walls)
+    with as_key(server, KEY_A) as a, as_key(server, KEY_B) as b:
+        _make_room(b)
+        owned = b.post("/v1/sessions", json={"name": "b-mapping"}).json()["id"]
+        assert b.post(f"/v1/sessions/{owned}/batches", json=sim_batches(run, per_batch=10)[0]).status_code == 202
+        assert b.post(f"/v1/sessions/{owned}/flush", params={"timeout_s": 60}).status_code == 200
+        made = b.post("/v1/maps", json={"name": "b-floor", "pgm_base64": base64.b64encode(pgm).decode(),
+                                        "yaml": yaml})
+        assert made.status_code == 201, made.text
+        map_id = made.json()["id"]
+        loc = b.post("/v1/sessions", json={"name": "b-loc", "map": {"map_id": map_id}})
+        assert loc.status_code == 201, loc.text
+        loc_id = loc.json()["id"]
+        scan = scan_json(run.scans[0])
+        # A cannot read B's map, localise in it or in B's session, or make a map of B's session
+        unknown_map = "m" + "f" * 12
+        theirs, nobody = a.get(f"/v1/maps/{map_id}"), a.get(f"/v1/maps/{unknown_map}")
+        assert theirs.status_code == nobody.status_code == 404
+        assert theirs.content.replace(map_id.encode(), b"ID") == nobody.content.replace(unknown_map.encode(), b"ID")
+        assert b"b-floor" not in theirs.content
+        in_their_map = a.post("/v1/sessions", json={"map": {"map_id": map_id}})
+        assert in_their_map.status_code == 404, in_their_map.text
+        assert in_their_map.json()["type"] == "/problems/unknown-map"
+        of_their_session = a.post("/v1/sessions", json={"map": {"session_id": owned}})
+        assert of_their_session.status_code == 404, of_their_session.text
+        assert of_their_session.json()["type"] == "/problems/unknown-session"
+        localize = a.post(f"/v1/sessions/{loc_id}/localize", json={"scan": scan, "pose": {"x": 2, "y": 1}})
+        assert localize.status_code == 404 and localize.json()["type"] == "/problems/unknown-session"
+        # while B may do all of it
+        assert b.get(f"/v1/maps/{map_id}").json()["name"] == "b-floor"
+        mine = b.post(f"/v1/sessions/{loc_id}/localize", json={"scan": scan, "pose": {"x": 2, "y": 1}})
+        assert mine.status_code in (200, 422), mine.text
+        assert b.delete(f"/v1/sessions/{loc_id}").status_code == 204
+        own = b.post("/v1/sessions", json={"name": "b-own-map", "map": {"session_id": owned}})
+        assert own.status_code == 201, own.text
+        _make_room(b)
+
+
+def test_idempotency_keys_belong_to_the_api_key(server, a_session):
+    with as_key(server, KEY_A) as a, as_key(server, KEY_B) as b:
+        _make_room(a, keep=a_session)
+        _make_room(b)
+        mine = a.post("/v1/sessions", json={"name": "same"}, headers={"Idempotency-Key": "shared-k1"})
+        theirs = b.post("/v1/sessions", json={"name": "same"}, headers={"Idempotency-Key": "shared-k1"})
+        assert mine.status_code == theirs.status_code == 201, (mine.text, theirs.text)
+        assert mine.json()["id"] != theirs.json()["id"] and "idempotent-replayed" not in theirs.headers
+        assert b.post("/v1/sessions", json={"name": "same"},
+                      headers={"Idempotency-Key": "shared-k1"}).json()["id"] == theirs.json()["id"]
+        _make_room(a, keep=a_session)
+        _make_room(b)

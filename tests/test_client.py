@@ -54,16 +54,21 @@ def test_retries_give_up_with_server_unavailable():
     assert err.value.status == 500
 
 
-def test_create_session_is_not_retried_after_a_reply():
+def test_create_session_is_retried_under_one_idempotency_key():
     calls = []
 
     def handler(request):
         calls.append(request)
-        return httpx.Response(502, text="bad gateway")
+        if len(calls) < 3:
+            return httpx.Response(502, text="bad gateway")
+        return httpx.Response(201, json={"id": "s1", "name": "x"})
 
-    with mock_client(handler) as client, pytest.raises(ServerUnavailable):
-        client.create_session("x")
-    assert len(calls) == 1
+    with mock_client(handler) as client:
+        assert client.create_session("x")["id"] == "s1"
+        client.create_session("y")
+    keys = [c.headers["idempotency-key"] for c in calls]
+    # the retries carried the first attempt's key, which is what makes them safe; a new create has its own
+    assert len(calls) == 4 and keys[0] == keys[1] == keys[2] != keys[3]
 
 
 def test_4xx_raises_client_error_with_problem_and_no_retry():

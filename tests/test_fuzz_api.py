@@ -47,7 +47,8 @@ CASES = sorted((path, method.upper(), mode) for path, item in _SPEC.items() for 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = LiveServer(tmp_path_factory.mktemp("fuzz") / "cairn-data", env={"CAIRN_MAX_SESSIONS_PER_KEY": "10000"})
+    s = LiveServer(tmp_path_factory.mktemp("fuzz") / "cairn-data",
+                   env={"CAIRN_MAX_SESSIONS_PER_KEY": "10000", "CAIRN_MAX_SESSIONS": "10000"})
     s.start()
     yield s
     s.stop()
@@ -100,7 +101,8 @@ KEY = "fuzz-key-0123456789abcdef"
 @pytest.fixture(scope="module")
 def keyed_server(tmp_path_factory):
     s = LiveServer(tmp_path_factory.mktemp("fuzz-keys") / "cairn-data",
-                   env={"CAIRN_API_KEYS": KEY, "CAIRN_MAX_SESSIONS_PER_KEY": "10000"})
+                   env={"CAIRN_API_KEYS": KEY, "CAIRN_MAX_SESSIONS_PER_KEY": "10000",
+                        "CAIRN_MAX_SESSIONS": "10000"})
     s.start()
     yield s
     s.stop()

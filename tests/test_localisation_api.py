@@ -2,13 +2,17 @@
 from __future__ import annotations
 
 import base64
+import math
+import threading
+import time
 
 import numpy as np
-
+import pytest
+from conftest import LiveServer
 from localisation_helpers import floor_map_files, position_rmse
-from server_helpers import sim_batches, sim_run, scan_json
+from server_helpers import scan_json, sim_batches, sim_run
 
-from clients.sim import l_shaped_floor
+from clients.sim import l_shaped_floor, simulate_scan, square_room
 
 
 def upload(client, pgm: bytes, yaml: str):
@@ -69,3 +73,124 @@ def test_malformed_uploads_are_refused_naming_the_problem(live_server):
         body = r.json()
         assert field in [e["field"] for e in body["errors"]] and words in r.text, body
     assert unknown.status_code == 404
+
+
+# -- /localize: bounded cost ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def loc_server(tmp_path_factory):
+    s = LiveServer(tmp_path_factory.mktemp("localize") / "cairn-data")
+    s.start()
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def room_session(loc_server):
+    """A localisation session in the small square room's map (global localisation takes a second or two)."""
+    pgm, yaml = floor_map_files(square_room().walls)
+    with loc_server.client() as c:
+        map_id = upload(c, pgm, yaml).json()["id"]
+        return c.post("/v1/sessions", json={"name": "room", "map": {"map_id": map_id}}).json()["id"]
+
+
+def _with(yaml: str, key: str, value: str) -> str:
+    return "\n".join(f"{key}: {value}" if line.startswith(f"{key}:") else line for line in yaml.splitlines())
+
+
+@pytest.mark.parametrize("key, value, field", [
+    ("origin", "[1e308, 1e308, 0]", "yaml.origin"),
+    ("origin", "[nan, 0, 0]", "yaml.origin"),
+    ("origin", "[0, inf, 0]", "yaml.origin"),
+    ("origin", "[0, 0, nan]", "yaml.origin"),
+    ("origin", "[2e6, 0, 0]", "yaml.origin"),
+    ("resolution", "nan", "yaml.resolution"),
+    ("resolution", "inf", "yaml.resolution"),
+    ("resolution", "1e-300", "yaml.resolution"),
+    ("resolution", "1e300", "yaml.resolution"),
+    ("resolution", "0.0001", "yaml.resolution"),
+    ("resolution", "-0.05", "yaml.resolution"),
+    ("occupied_thresh", "nan", "yaml.occupied_thresh"),
+    ("occupied_thresh", "1.5", "yaml.occupied_thresh"),
+    ("free_thresh", "0.9", "yaml.free_thresh"),
+])
+def test_map_yaml_extremes_are_422_naming_the_field(loc_server, key, value, field):
+    pgm, yaml = floor_map_files(l_shaped_floor().walls)
+    with loc_server.client() as c:
+        r = upload(c, pgm, _with(yaml, key, value))
+        assert r.status_code == 422, r.text
+        assert r.headers["content-type"].startswith("application/problem+json")
+        assert field in [e["field"] for e in r.json()["errors"]], r.json()
+        assert c.get("/healthz").status_code == 200
+
+
+def test_map_segments_far_away_are_422(loc_server):
+    pgm, yaml = floor_map_files(l_shaped_floor().walls)
+    with loc_server.client() as c:
+        r = c.post("/v1/maps", json={"pgm_base64": base64.b64encode(pgm).decode(), "yaml": yaml,
+                                     "segments": [[0, 0, 1, 1], [1e308, 0, -1e308, 1]]})
+    assert r.status_code == 422, r.text
+    assert "segments[1]" in [e["field"] for e in r.json()["errors"]]
+
+
+def test_sensible_maps_still_upload(loc_server):
+    pgm, yaml = floor_map_files(l_shaped_floor().walls)
+    with loc_server.client() as c:
+        for resolution, origin in (("0.01", "[-1.0, -1.0, 0.0]"), ("1.0", "[-500000.0, 999.5, 0.0]")):
+            r = upload(c, pgm, _with(_with(yaml, "resolution", resolution), "origin", origin))
+            assert r.status_code == 201, r.text
+
+
+def room_scan(n_beams: int = 90, fov_rad: float = math.pi) -> dict:
+    scan = simulate_scan(square_room().walls, np.array([3.0, 2.5, 0.3]), 1.0, np.random.default_rng(0),
+                         n_beams=n_beams, fov_rad=fov_rad)
+    return scan_json(scan)
+
+
+def test_global_localize_over_its_ray_budget_is_422_at_once(loc_server, room_session):
+    with loc_server.client() as c:
+        t0 = time.monotonic()
+        r = c.post(f"/v1/sessions/{room_session}/localize", json={"scan": room_scan(8192, 2 * math.pi)})
+        assert time.monotonic() - t0 < 5.0
+    assert r.status_code == 422, r.text
+    assert "scan.ranges" in [e["field"] for e in r.json()["errors"]] and "CAIRN_MAX_GLOBAL_LOCALIZE_RAYS" in r.text
+
+
+def test_a_scan_with_a_needle_fine_angular_step_is_refused(loc_server, room_session):
+    scan = {**room_scan(), "angle_increment": 1e-9}
+    with loc_server.client() as c:
+        t0 = time.monotonic()
+        r = c.post(f"/v1/sessions/{room_session}/localize", json={"scan": scan})
+        assert time.monotonic() - t0 < 5.0
+    assert r.status_code == 422, r.text
+    assert "scan.angle_increment" in [e["field"] for e in r.json()["errors"]]
+
+
+def test_a_localize_scan_is_held_to_the_beam_limit(loc_server, room_session):
+    scan = {**room_scan(), "ranges": [2.0] * 8193, "angle_increment": 2 * math.pi / 8193}
+    with loc_server.client() as c:
+        r = c.post(f"/v1/sessions/{room_session}/localize", json={"scan": scan, "pose": {"x": 3, "y": 2.5}})
+    assert r.status_code == 413, r.text
+    assert "scan.ranges" in [e["field"] for e in r.json()["errors"]]
+
+
+def test_global_localisations_take_turns_on_their_own_limiter(loc_server, room_session):
+    results = {}
+
+    def first():
+        with loc_server.client(timeout=120) as c:
+            results["first"] = c.post(f"/v1/sessions/{room_session}/localize", json={"scan": room_scan()})
+
+    worker = threading.Thread(target=first)
+    worker.start()
+    time.sleep(0.5)
+    with loc_server.client() as c:
+        busy = c.post(f"/v1/sessions/{room_session}/localize", json={"scan": room_scan()})
+        assert busy.status_code == 503, busy.text
+        assert busy.json()["type"] == "/problems/localize-busy" and busy.headers["retry-after"]
+        # batch POSTs and reads are not held up meanwhile
+        t0 = time.monotonic()
+        assert c.get("/healthz").status_code == 200 and c.get("/v1/sessions").status_code == 200
+        assert time.monotonic() - t0 < 1.0
+    worker.join(120)
+    assert results["first"].status_code == 200, results["first"].text   # (the square room is symmetric: a pose,
+    assert len(results["first"].json()["covariance"]) == 9                # not necessarily the true one)

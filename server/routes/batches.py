@@ -7,11 +7,19 @@ import anyio
 from fastapi import APIRouter, Query, Request, status
 
 from graph.config import SpotConfig
-from server.bodies import json_body, parse_body
+from server.bodies import json_body, parse_body, require_json
 from server.deps import ManagerDep, SettingsDep
 from server.errors import FlushTimeout, InvalidBatch
 from server.routes import problem_responses
-from server.schemas import BatchAccepted, BatchIn, FlushResult, SessionStatus, check_batch_limits, spot_errors
+from server.schemas import (
+    BatchAccepted,
+    BatchIn,
+    FlushResult,
+    SessionStatus,
+    angular_step_error,
+    check_batch_limits,
+    spot_errors,
+)
 
 router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["batches"])
 
@@ -21,12 +29,14 @@ OPENAPI_BODIES = (BatchIn,)
 
 
 @router.post("/batches", status_code=status.HTTP_202_ACCEPTED, response_model=BatchAccepted,
-             responses=problem_responses(404, 409, 413, 422, 429), openapi_extra=json_body(BatchIn))
+             responses=problem_responses(404, 409, 413, 415, 422, 429, 503, 507), openapi_extra=json_body(BatchIn))
 async def post_batch(request: Request, session_id: str, manager: ManagerDep, settings: SettingsDep) -> BatchAccepted:
-    """Append a batch (body: BatchIn); the reply is sent only after it is durably stored. Processing is
-    asynchronous. 429 with Retry-After while the session's worker is CAIRN_MAX_PENDING_BATCHES behind."""
+    """Append a batch (body: BatchIn, Content-Type application/json); the reply is sent only after it is
+    durably stored. Processing is asynchronous. 429 with Retry-After while the session's worker is
+    CAIRN_MAX_PENDING_BATCHES behind; 507 when the store is full (nothing stored)."""
     # Parsing a big body is CPU: on a worker thread, so the event loop keeps serving everyone else
     body = await request.body()
+    require_json(request.headers.get("content-type"))
     return await anyio.to_thread.run_sync(_accept_batch, session_id, body, manager, settings)
 
 
@@ -34,7 +44,10 @@ def _accept_batch(session_id: str, body: bytes, manager, settings) -> BatchAccep
     manager.worker(session_id)  # 404 before any other complaint
     batch = parse_body(BatchIn, body)
     check_batch_limits(batch, settings)
-    if errors := batch.field_errors():
+    errors = batch.field_errors()
+    errors += [e for i, scan in enumerate(batch.scans)
+               if (e := angular_step_error(scan, f"scans[{i}]", settings.max_beams_per_scan)) is not None]
+    if errors:
         raise InvalidBatch("the batch breaks a rule the schema cannot express", errors)
     if batch.spots:
         rig = SpotConfig(**manager.get(session_id).config.get("spots", {})).rig()
