@@ -154,6 +154,12 @@ class IdempotencyKeyReused(ServiceError):
     status, title, slug = 422, "Idempotency-Key reused with another request", "idempotency-key-reused"
 
 
+class IdempotencyKeyInUse(ServiceError):
+    """The session an Idempotency-Key created is being deleted: the key is free once it is gone."""
+
+    status, title, slug = 409, "Idempotency-Key in use", "idempotency-key-in-use"
+
+
 class LocalizeBusy(ServiceError):
     """CAIRN_GLOBAL_LOCALIZE_CONCURRENCY global localisations are running: retry after a while."""
 

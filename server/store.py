@@ -30,6 +30,7 @@ from frontends.errors import CairnError
 from server.errors import (
     BatchConflict,
     FieldError,
+    IdempotencyKeyInUse,
     OdometrySourceConflict,
     StaleStamp,
     StorageFull,
@@ -291,11 +292,19 @@ class SqliteStore(Store):
                        request_digest: str | None = None) -> SessionRecord:
         created = time.time()
         with self._lock, self._writing("the session"):
-            self._db.execute(
-                "INSERT INTO sessions (id, name, config, created, owner, idempotency_key, request_digest)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (session_id, name, _canonical_json(config), created, owner, idempotency_key, request_digest),
-            )
+            try:
+                self._db.execute(
+                    "INSERT INTO sessions (id, name, config, created, owner, idempotency_key, request_digest)"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (session_id, name, _canonical_json(config), created, owner, idempotency_key, request_digest),
+                )
+            except sqlite3.IntegrityError:
+                if idempotency_key is None:
+                    raise
+                raise IdempotencyKeyInUse(
+                    f"the session Idempotency-Key {idempotency_key!r} created is being deleted; retry",
+                    [FieldError("Idempotency-Key", "its session is being deleted")], headers={"Retry-After": "1"},
+                ) from None
         return SessionRecord(id=session_id, name=name, config=config, created=created, owner=owner,
                              idempotency_key=idempotency_key, request_digest=request_digest)
 

@@ -6,7 +6,7 @@ import threading
 
 import pytest
 
-from server.errors import BatchConflict, StaleStamp, StorageFull, UnknownSession
+from server.errors import BatchConflict, IdempotencyKeyInUse, StaleStamp, StorageFull, UnknownSession
 from server.store import SqliteStore, StoreCorrupt
 
 
@@ -225,3 +225,15 @@ def test_a_new_store_is_created_where_none_was(tmp_path):
         assert not list(path.parent.glob("*.new*"))
     finally:
         s.close()
+
+
+def test_an_idempotency_key_names_one_live_session_per_owner(store):
+    store.create_session("s1", "one", {}, owner="a", idempotency_key="k", request_digest="d1")
+    store.create_session("s2", "two", {}, owner="b", idempotency_key="k", request_digest="d1")   # another owner
+    assert store.session_by_idempotency_key("a", "k").id == "s1"
+    assert store.session_by_idempotency_key(None, "k") is None
+    with pytest.raises(IdempotencyKeyInUse):
+        store.create_session("s3", "three", {}, owner="a", idempotency_key="k", request_digest="d1")
+    store.delete_session("s1")   # a deleted session frees its key
+    assert store.session_by_idempotency_key("a", "k") is None
+    assert store.create_session("s4", "four", {}, owner="a", idempotency_key="k").id == "s4"

@@ -39,7 +39,8 @@ def session_public(manager: SessionManager, record: SessionRecord, status_: dict
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionPublic,
-             responses=problem_responses(404, 415, 422, 503), openapi_extra=json_body(SessionCreate, required=False))
+             responses=problem_responses(404, 409, 415, 422, 503, 507),
+             openapi_extra=json_body(SessionCreate, required=False))
 async def create_session(request: Request, response: Response, manager: ManagerDep, caller: CallerDep,
                          idempotency_key: IdempotencyKey = None) -> SessionPublic:
     """A new session (body: SessionCreate, optional), owned by the caller's API key (422 once the key holds
@@ -82,7 +83,7 @@ def get_session(session_id: str, manager: ManagerDep) -> SessionPublic:
     return session_public(manager, manager.get(session_id))
 
 
-@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, responses=problem_responses(404))
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, responses=problem_responses(404, 503, 507))
 def delete_session(session_id: str, manager: ManagerDep) -> Response:
     manager.delete(session_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
