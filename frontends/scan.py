@@ -60,32 +60,45 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return points[voxel_indices(points, voxel_m)]
 
 
-def voxel_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Indices, increasing, of the first point met in each occupied voxel."""
-    if points.shape[0] == 0 or voxel_m <= 0:
-        return np.arange(points.shape[0])
+def voxel_indices(points: np.ndarray, voxel_m: float, first: np.ndarray | None = None) -> np.ndarray:
+    """Indices, increasing, of the first point met in each occupied voxel.
+
+    ``first`` (n,) bool, optional: these points are met before the others (they win their voxel),
+    the indices still increasing.
+    """
+    n = points.shape[0]
+    if n == 0 or voxel_m <= 0:
+        return np.arange(n)
     pts = np.ascontiguousarray(points, dtype=float)
-    with np.errstate(over="ignore", invalid="ignore"):
-        lo, hi = np.floor(pts.min(axis=0) / voxel_m), np.floor(pts.max(axis=0) / voxel_m)
-        extent = hi - lo + 1.0
-    if not np.all(np.isfinite(extent)) or extent[0] * extent[1] >= 2.0 ** 62:
-        return np.arange(points.shape[0])    # voxels finer than the points can be told apart: keep all
-    return _first_in_voxel(pts, voxel_m, lo[0], lo[1], int(extent[1]))
+    preferred = np.zeros(0, np.bool_) if first is None else np.ascontiguousarray(first, dtype=np.bool_)
+    keep = _first_in_voxel(pts, float(voxel_m), preferred)
+    return np.arange(n) if keep is None else keep
 
 
 @njit(cache=True, nogil=True)
-def _first_in_voxel(points, voxel_m, lo_x, lo_y, extent_y):
-    """Increasing indices of the first point in each voxel; cells anchored at the origin, keyed
-    (cx - lo_x) * extent_y + (cy - lo_y)."""
+def _first_in_voxel(points, voxel_m, preferred):
+    """Increasing indices of the first point in each voxel (cells anchored at the origin), points
+    marked ``preferred`` (when given) met first; None when the voxels cannot be keyed in 62 bits."""
     n = points.shape[0]
+    cx = np.empty(n, np.float64)
+    cy = np.empty(n, np.float64)
+    for i in range(n):
+        cx[i] = math.floor(points[i, 0] / voxel_m)
+        cy[i] = math.floor(points[i, 1] / voxel_m)
+    lo_x, hi_x, lo_y, hi_y = cx.min(), cx.max(), cy.min(), cy.max()
+    ex, ey = hi_x - lo_x + 1.0, hi_y - lo_y + 1.0
+    if not (math.isfinite(ex) and math.isfinite(ey)) or ex * ey >= 2.0 ** 62:
+        return None                          # voxels finer than the points can be told apart: keep all
+    extent_y = np.int64(ey)
     keys = np.empty(n, np.int64)
     for i in range(n):
-        keys[i] = ((np.int64(math.floor(points[i, 0] / voxel_m)) - np.int64(lo_x)) * extent_y
-                   + np.int64(math.floor(points[i, 1] / voxel_m)) - np.int64(lo_y))
+        keys[i] = (np.int64(cx[i] - lo_x) * extent_y + np.int64(cy[i] - lo_y)) * 2
+        if preferred.shape[0] and not preferred[i]:
+            keys[i] += 1                     # same voxel, met after the preferred points
     order = np.argsort(keys, kind="mergesort")
     keep = np.zeros(n, np.bool_)
     for k in range(n):
-        if k == 0 or keys[order[k]] != keys[order[k - 1]]:
+        if k == 0 or keys[order[k]] // 2 != keys[order[k - 1]] // 2:
             keep[order[k]] = True
     return np.flatnonzero(keep)
 

@@ -66,9 +66,8 @@ def _place(points, normals, sizes, poses, out_points, out_normals):
 
 
 def merged_reference(points: np.ndarray, normals: np.ndarray, planar: np.ndarray, voxel_m: float) -> ReferenceCloud:
-    """One reference cloud from oriented points already in one frame, thinned to a voxel each."""
-    # prefer line-like points when thinning: sort them first, so they win their voxel
-    order = np.argsort(~planar, kind="stable")
-    points, normals, planar = points[order], normals[order], planar[order]
-    keep = voxel_indices(points, voxel_m)
+    """One reference cloud from oriented points already in one frame, thinned to a voxel each;
+    line-like points win their voxel, and come first."""
+    keep = voxel_indices(points, voxel_m, first=planar)
+    keep = keep[np.argsort(~planar[keep], kind="stable")]
     return reference_from_oriented(points[keep], normals[keep], planar[keep])

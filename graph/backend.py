@@ -72,10 +72,14 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_i
 class PoseGraph:
     """Incremental 2D pose graph over keyframes."""
 
-    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1,
+    def __init__(self, relinearize_m: float = 0.01, relinearize_rad: float = 0.01, relinearize_skip: int = 1,
                  cauchy_scale: float = 1.0):
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(relinearize_threshold)
+        # a variable is relinearised once its delta exceeds these in position or heading
+        thresholds = gtsam.ISAM2ThresholdMap()
+        for symbol in ("x", "l"):
+            thresholds.insert((symbol, np.array([relinearize_m, relinearize_m, relinearize_rad])))
+        params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = relinearize_skip
         self._params = params
         self._isam = gtsam.ISAM2(params)

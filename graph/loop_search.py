@@ -26,6 +26,9 @@ class LoopSearch:
     # in full this often, and in between only the newest keyframes are read (older estimates move
     # when a loop lands, and then the copy is read afresh)
     POSES_REFRESH_KEYFRAMES = 10
+    # iSAM2 updates after a loop lands, beyond the keyframe's own: a loop's correction spreads
+    # over more than one Gauss-Newton step
+    EXTRA_ITERATIONS = 2
 
     def __init__(self, cfg: LoopClosure, icp, covariance_inflation: float, graph: PoseGraph, track: KeyframeTrack):
         self.cfg = cfg
@@ -36,17 +39,20 @@ class LoopSearch:
         self._poses_read_at = 0
         self._examined_conflicts: set[tuple[int, int]] = set()   # loops in conflict that GNC kept
         self._last_retraction = 0          # keyframe count at the last look (the first waits retract_every too)
+        self._big = False                  # the loops added move the estimate far: land them by a batch
         self.seconds = {"loop_search": 0.0, "optimisation": 0.0}
 
     def estimate_moved(self) -> None:
         """Something other than a loop moved old keyframes (a batch, spots, refinement)."""
         self._poses = None
 
-    def keyframe(self, k: int, points_base: np.ndarray) -> None:
-        """Keyframe k (its points (m, 2), base frame) is in the graph: look for a loop and close it."""
+    def keyframe(self, k: int, points_base: np.ndarray, estimate: np.ndarray) -> bool:
+        """Keyframe k (its points (m, 2), base frame; its initial estimate (3,)) is in the graph, not yet
+        optimised: look for a loop and add it. True when loops were added: then ``land`` optimises,
+        else the caller's plain update does."""
         t0 = time.perf_counter()
         track = self._track
-        poses = self._search_poses()
+        poses = self._search_poses(k, estimate)
         j = self.closer.propose(k, poses, track.path_m, track.drift_var)
         found = None
         if j is not None:
@@ -54,24 +60,25 @@ class LoopSearch:
             if job is not None:
                 found = self.closer.finish(job, self.closer.verifier.run(job))
         loops = self.closer.gate(found, poses, track.drift_var) if found is not None else []
-        self.seconds["loop_search"] += time.perf_counter() - t0
-        if loops:
-            self._add(loops)
-
-    def _add(self, loops) -> None:
-        t0 = time.perf_counter()
-        self._poses = None
-        big = False
+        self._poses = None if loops else poses[:k]      # a loop moves old keyframes: read them afresh
+        self._big = False
         for m in loops:
             info = inverse_psd(start_to_end_frame(m.measurement, m.covariance))
             self._graph.add_between(m.j, m.k, m.measurement, info, "loop", robust=True)
             err = m.measurement - m.guess
-            big |= bool(np.hypot(err[0], err[1]) > self.cfg.batch_after_m
-                        or abs(wrap_angle(err[2])) > self.cfg.batch_after_rad)
-        if big:
+            self._big |= bool(np.hypot(err[0], err[1]) > self.cfg.batch_after_m
+                              or abs(wrap_angle(err[2])) > self.cfg.batch_after_rad)
+        self.seconds["loop_search"] += time.perf_counter() - t0
+        return bool(loops)
+
+    def land(self) -> None:
+        """Optimise after the loops ``keyframe`` added: a batch when one moves the estimate far, iSAM2
+        with extra iterations otherwise; then look for loops the graph contradicts."""
+        t0 = time.perf_counter()
+        if self._big:
             self._graph.reoptimise_batch()
         else:
-            self._graph.update(extra_iterations=2)
+            self._graph.update(extra_iterations=self.EXTRA_ITERATIONS)
         self.retract_contradicted()
         self.seconds["optimisation"] += time.perf_counter() - t0
 
@@ -93,13 +100,13 @@ class LoopSearch:
         self.closer.retracted(removed, reinstated)
         self._examined_conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > cfg.gate_chi2}
 
-    def _search_poses(self) -> np.ndarray:
-        """(n, 3) keyframe estimates for proposing and preparing a search."""
-        cache, n = self._poses, len(self._track)
-        if cache is None or n - self._poses_read_at >= self.POSES_REFRESH_KEYFRAMES:
-            cache = self._graph.poses()
-            self._poses_read_at = n
-        elif cache.shape[0] < n:
-            cache = np.vstack([cache, [self._graph.pose(k) for k in range(cache.shape[0], n)]])
-        self._poses = cache
-        return cache
+    def _search_poses(self, k: int, estimate: np.ndarray) -> np.ndarray:
+        """(k + 1, 3) keyframe estimates for proposing and preparing a search at keyframe k, whose own
+        estimate is given (it is not optimised yet)."""
+        cache = self._poses
+        if cache is None or k - self._poses_read_at >= self.POSES_REFRESH_KEYFRAMES:
+            cache = self._graph.poses()[:k] if k else np.zeros((0, 3))
+            self._poses_read_at = k
+        elif cache.shape[0] < k:
+            cache = np.vstack([cache, [self._graph.pose(i) for i in range(cache.shape[0], k)]])
+        return np.vstack([cache, np.asarray(estimate, float)[None]])

@@ -182,10 +182,11 @@ class SlamPipeline:
         track.add_scan(scan.stamp, odom, node, np.zeros(3))
         if self._lines is not None:
             self._lines.keyframe(node, estimate, points_laser, scan.angle_increment)
-        self._update_graph()
+        if self._search_loops and self._loops.keyframe(node, oriented.points, estimate):
+            self._loops.land()
+        else:
+            self._update_graph()
         self._sequential.keyframe_added(track, inc)
-        if self._search_loops:
-            self._loops.keyframe(node, oriented.points)
 
     def _update_graph(self) -> None:
         t0 = time.perf_counter()
