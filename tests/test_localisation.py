@@ -15,7 +15,7 @@ from graph.localisation import LocalisationPipeline, localise_globally, match_sc
 from graph.localisation_map import LocalisationMap
 from server.errors import UnknownMap
 from server.map_store import get_map
-from server.store import MapRecord, SqliteStore
+from server.store import SCHEMA_VERSION, MapRecord, SqliteStore
 from localisation_helpers import floor_grid, floor_map_files, panoramic_scans, position_rmse
 
 
@@ -105,7 +105,7 @@ def test_store_migration_keeps_old_files_and_adds_maps(tmp_path):
         get_map(reopened, "m1", "key-b")                 # another key's map is unknown to it
     with pytest.raises(UnknownMap):
         reopened.get_map("absent")
-    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == 4
+    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     reopened.close()
 
 
