@@ -141,8 +141,11 @@ def test_a_damaged_store_stops_the_start_with_a_clear_message(tmp_path, damage):
     path.write_bytes({"garbage": b"\x00garbage" * 512, "truncated": data[: len(data) // 3],
                       "page": data[:page] + bytes(4096) + data[page + 4096:]}[damage])
     damaged = path.read_bytes()
-    with pytest.raises(RuntimeError, match="server exited") as failed:
-        server.start()
+    try:
+        with pytest.raises(RuntimeError, match="server exited") as failed:
+            server.start()
+    finally:
+        server.stop()   # if it started after all
     message = str(failed.value)
     assert "refusing to start" in message and str(path) in message and "backup" in message, message[-2000:]
     assert path.read_bytes() == damaged       # nothing was overwritten or started afresh
