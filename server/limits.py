@@ -40,9 +40,9 @@ class BodySizeLimit:
             if message is None:
                 await self._too_slow(scope, receive, send, size)
                 return
-            messages.append(message)
             if message["type"] != "http.request":
-                break  # client went away; let the app see it
+                return  # the client went away mid-body: no one to answer, nothing to do (logged as 499)
+            messages.append(message)
             size += len(message.get("body", b""))
             if size > self.max_body_bytes:
                 await self._refuse(scope, receive, send, f"more than {self.max_body_bytes} bytes streamed")

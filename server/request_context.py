@@ -19,6 +19,8 @@ log = logging.getLogger("cairn.request")
 
 REQUEST_ID_HEADER = b"x-request-id"
 _SANE_ID = re.compile(rb"[A-Za-z0-9._:\-]{1,128}")
+# Logged and counted for a request whose client went away before any response (nginx's convention)
+CLIENT_CLOSED = 499
 # Polled endpoints: their request lines go to debug, not info
 _QUIET_PATHS = frozenset({"/healthz", "/metrics"})
 
@@ -45,7 +47,7 @@ class RequestContext:
         token = request_id_var.set(request_id)
         session_token = session_id_var.set(None)
         t0 = time.perf_counter()
-        status = 500
+        status = CLIENT_CLOSED   # until a response starts: what is logged if the app answers no one
 
         async def send_with_id(message):
             nonlocal status
@@ -56,6 +58,10 @@ class RequestContext:
 
         try:
             await self.app(scope, receive, send_with_id)
+        except BaseException:
+            if status == CLIENT_CLOSED:
+                status = 500
+            raise
         finally:
             duration_s = time.perf_counter() - t0
             route = getattr(scope.get("route"), "path", None) or "unmatched"

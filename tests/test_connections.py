@@ -137,3 +137,20 @@ def test_connections_over_the_cap_close_the_longest_idle_first(tmp_path):
             s.close()
     finally:
         server.stop()
+
+
+def test_a_client_gone_mid_body_is_no_server_error(server):
+    with server.client() as c:
+        sid = c.post("/v1/sessions").json()["id"]
+    s = socket.create_connection(("127.0.0.1", server.port), timeout=10)
+    s.sendall(f"POST /v1/sessions/{sid}/batches HTTP/1.1\r\nHost: cairn\r\nContent-Type: application/json\r\n"
+              f"Content-Length: 1000\r\nX-Request-ID: gone-mid-body\r\n\r\n{{\"batch_id\": ".encode())
+    time.sleep(0.3)
+    s.close()
+    time.sleep(0.5)
+    lines = [line for line in server.log().splitlines() if "gone-mid-body" in line]
+    assert lines and all("level=error" not in line and "Traceback" not in line for line in lines), lines
+    assert "status=499" in lines[-1]
+    with server.client() as c:
+        assert 'status="499"' in c.get("/metrics").text and 'status="500"' not in c.get("/metrics").text
+        assert c.get(f"/v1/sessions/{sid}").json()["status"]["batches_accepted"] == 0
