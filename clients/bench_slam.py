@@ -9,8 +9,8 @@ with ``via_http``), the estimate is written as TUM, and a *scorer* turns
 ``referee_scorer`` runs the shared ``score.py`` as it is, ``evaluate_scorer`` computes
 the same figures with :mod:`clients.evaluate`.
 
-Wall time is measured around the replay alone (reading the log and scoring are
-outside it); the split comes from the pipeline's own ``timings_s``, and "other"
+Wall time is measured around the replay alone (reading the log, loading the
+compiled kernels, as a server does at start-up, and scoring are outside it); the split comes from the pipeline's own ``timings_s``, and "other"
 is the rest (odometry buffering, submap assembly, snapshots, HTTP when replayed
 through a server). Parallel runs (``jobs > 1``) share the CPU, so their times say
 little.
@@ -246,10 +246,13 @@ def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, An
     from graph.exports import write_tum_trajectory
     from graph.pipeline import SlamPipeline
 
+    from frontends.kernels import load_kernels
+
     wheels = OdometrySource(odometry_source) is OdometrySource.wheels
     config = with_wheel_geometry(config) if wheels else dict(config or {})
     session_config = SessionConfig.model_validate(config)
     streams = wheel_streams(carmen, config["wheels"]) if wheels else None
+    load_kernels()       # as a server does at start-up: compiled code is loaded outside the clock
     t0 = time.perf_counter()
     pipeline = SlamPipeline(session_config)
     if wheels:

@@ -129,15 +129,21 @@ class LineMap:
                     refs: list[tuple[int, LineSegment]]) -> int | None:
         """Landmark id of the reference passing both gates with the smallest Mahalanobis distance."""
         best_id, best_d2 = None, math.inf
+        p = self.params
         for lm_id, ref in refs:
-            if segment_distance(ref, seg, self.params.max_gap_m) > self.params.max_distance_m:
+            if segment_distance(ref, seg, p.max_gap_m) > p.max_distance_m:
                 continue
-            innovation = line_difference(seg, ref)
-            if abs(innovation[1]) > self.params.max_angle_rad:
+            d_rho, d_alpha = _line_difference(seg, ref)
+            if abs(d_alpha) > p.max_angle_rad:
                 continue
             cov = meas_cov + ref.covariance + self._floor
-            d2 = float(innovation @ np.linalg.solve(cov, innovation))
-            if d2 <= self.params.gate_chi2 and d2 < best_d2:
+            # innovation' cov^-1 innovation for the 2 x 2 case
+            a, b, d = float(cov[0, 0]), float(0.5 * (cov[0, 1] + cov[1, 0])), float(cov[1, 1])
+            det = a * d - b * b
+            if not det > 0.0:
+                continue
+            d2 = (d * d_rho * d_rho - 2.0 * b * d_rho * d_alpha + a * d_alpha * d_alpha) / det
+            if d2 <= p.gate_chi2 and d2 < best_d2:
                 best_id, best_d2 = lm_id, d2
         return best_id
 
@@ -168,12 +174,16 @@ class LineMap:
 
 def line_difference(seg: LineSegment, ref: LineSegment) -> np.ndarray:
     """(Δρ m, Δα rad) of seg minus ref, with seg written in ref's orientation (ρ may go negative)."""
-    d_alpha = float(wrap_angle(seg.alpha - ref.alpha))
+    return np.array(_line_difference(seg, ref))
+
+
+def _line_difference(seg: LineSegment, ref: LineSegment) -> tuple[float, float]:
+    d_alpha = (seg.alpha - ref.alpha + math.pi) % (2.0 * math.pi) - math.pi
     rho = seg.rho
     if abs(d_alpha) > math.pi / 2:   # the same line with its normal flipped (it passes near the origin)
-        d_alpha = float(wrap_angle(d_alpha + math.pi))
+        d_alpha = (d_alpha + 2.0 * math.pi) % (2.0 * math.pi) - math.pi
         rho = -rho
-    return np.array([rho - ref.rho, d_alpha])
+    return rho - ref.rho, d_alpha
 
 
 def segment_distance(ref: LineSegment, seg: LineSegment, max_gap_m: float = 0.0) -> float:
@@ -181,11 +191,15 @@ def segment_distance(ref: LineSegment, seg: LineSegment, max_gap_m: float = 0.0)
 
     Infinite when the two extents, projected on ref's line, are further apart than ``max_gap_m``.
     """
-    t = ref.direction
-    s_ref, s_seg = np.sort(ref.endpoints @ t), np.sort(seg.endpoints @ t)
-    if max(s_ref[0], s_seg[0]) - min(s_ref[1], s_seg[1]) > max_gap_m:
+    c, s = math.cos(ref.alpha), math.sin(ref.alpha)
+    (r0x, r0y), (r1x, r1y) = ref.endpoints.tolist()
+    (s0x, s0y), (s1x, s1y) = seg.endpoints.tolist()
+    # along the line: t = (-sin α, cos α); across it: n = (cos α, sin α)
+    a0, a1 = -s * r0x + c * r0y, -s * r1x + c * r1y
+    b0, b1 = -s * s0x + c * s0y, -s * s1x + c * s1y
+    if max(min(a0, a1), min(b0, b1)) - min(max(a0, a1), max(b0, b1)) > max_gap_m:
         return math.inf
-    return float(np.abs(seg.endpoints @ ref.normal - ref.rho).max())
+    return max(abs(c * s0x + s * s0y - ref.rho), abs(c * s1x + s * s1y - ref.rho))
 
 
 __all__ = ["AssociationParams", "CHI2_2DOF_99", "LineLandmark", "LineMap", "line_difference",

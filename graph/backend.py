@@ -40,6 +40,9 @@ def gaussian_from_information(information: np.ndarray) -> gtsam.noiseModel.Base:
 
 
 BATCH_MAX_ITERATIONS = 50
+# A batch stops once an iteration lowers the error by less than this fraction: from iSAM2's estimate
+# the last per cent of a robust graph's error takes as many iterations as the first 99
+BATCH_RELATIVE_TOLERANCE = 1e-5
 
 
 def gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int = 50,
@@ -232,10 +235,11 @@ class PoseGraph:
         t0 = time.perf_counter()
         start = self._estimate if start is None else start
         if self._python_factors:
-            result = gauss_newton(self._all_factors, start, BATCH_MAX_ITERATIONS)
+            result = gauss_newton(self._all_factors, start, BATCH_MAX_ITERATIONS, BATCH_RELATIVE_TOLERANCE)
         else:
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(BATCH_MAX_ITERATIONS)
+            params.setRelativeErrorTol(BATCH_RELATIVE_TOLERANCE)
             result = gtsam.LevenbergMarquardtOptimizer(self._all_factors, start, params).optimize()
         self._isam = gtsam.ISAM2(self._params)
         self._isam.update(self._all_factors, result)

@@ -13,13 +13,20 @@ conflict check costs no factor evaluation through GTSAM.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
+from numba import njit
 
 from frontends.pose2d import between, compose
+
+
+# GNC's control parameter grows by this factor per outer step (1.4 in Yang et al.): on the shared
+# logs' 13 retraction looks 2 gives the same verdicts as 1.4 at four fifths of the cost
+GNC_STEP = 2.0
 
 
 @dataclass(frozen=True)
@@ -61,27 +68,43 @@ def chi2_at(constraints: list[Constraint], poses: np.ndarray) -> np.ndarray:
     return np.einsum("mi,mij,mj->m", e, info, e)
 
 
-def _adjoint(pose) -> np.ndarray:
-    """Pose2 adjoint (3, 3): T Exp(ξ) = Exp(Ad_T ξ) T, tangent (x, y, θ)."""
-    x, y, th = pose
-    c, s = np.cos(th), np.sin(th)
-    return np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])
-
-
 def fold_chain(measurements: np.ndarray, covariances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One edge for a chain of relative poses (m, 3) with covariances (m, 3, 3) in the tangent at
     each measurement: the composed pose and its covariance at it (Σ ← Ad(z⁻¹) Σ Ad(z⁻¹)ᵀ + Σ_z)."""
-    total, cov = measurements[0].copy(), covariances[0].copy()
-    for z, c in zip(measurements[1:], covariances[1:]):
-        ad = np.linalg.inv(_adjoint(z))
-        cov = ad @ cov @ ad.T + c
-        total = compose(total, z)
-    return total, 0.5 * (cov + cov.T)
+    z, cov = np.empty((1, 3)), np.empty((1, 3, 3))
+    _fold(np.ascontiguousarray(measurements, dtype=float), np.ascontiguousarray(covariances, dtype=float),
+          np.array([0, measurements.shape[0]]), z, cov)
+    return z[0], cov[0]
+
+
+@njit(cache=True, nogil=True)
+def _fold(steps, covs, bounds, out_z, out_cov):
+    """Each run steps[bounds[s]:bounds[s + 1]] composed into out_z[s], its covariance into out_cov[s]."""
+    ad = np.empty((3, 3))
+    for seg in range(bounds.shape[0] - 1):
+        a, b = bounds[seg], bounds[seg + 1]
+        x, y, th = steps[a, 0], steps[a, 1], steps[a, 2]
+        cov = covs[a].copy()
+        for k in range(a + 1, b):
+            zx, zy, zt = steps[k, 0], steps[k, 1], steps[k, 2]
+            c, s = math.cos(zt), math.sin(zt)
+            # Ad(z⁻¹) with z⁻¹ = (-Rᵀ t, -θ): [[c, s, y'], [-s, c, -x'], [0, 0, 1]]
+            xi, yi = -(c * zx + s * zy), -(-s * zx + c * zy)
+            ad[0, 0], ad[0, 1], ad[0, 2] = c, s, yi
+            ad[1, 0], ad[1, 1], ad[1, 2] = -s, c, -xi
+            ad[2, 0], ad[2, 1], ad[2, 2] = 0.0, 0.0, 1.0
+            cov = ad @ cov @ ad.T + covs[k]
+            ct, st = math.cos(th), math.sin(th)
+            x, y = x + ct * zx - st * zy, y + st * zx + ct * zy
+            th = (th + zt + math.pi) % (2.0 * math.pi) - math.pi
+        out_z[seg, 0], out_z[seg, 1], out_z[seg, 2] = x, y, th
+        out_cov[seg] = 0.5 * (cov + cov.T)
 
 
 def _inverse_psd(m: np.ndarray) -> np.ndarray:
-    evals, evecs = np.linalg.eigh(0.5 * (m + m.T))
-    return (evecs / np.maximum(evals, 1e-12)) @ evecs.T
+    """Inverse of symmetric PSD matrices (..., 3, 3), eigenvalues floored at 1e-12."""
+    evals, evecs = np.linalg.eigh(0.5 * (m + np.swapaxes(m, -1, -2)))
+    return (evecs / np.maximum(evals, 1e-12)[..., None, :]) @ np.swapaxes(evecs, -1, -2)
 
 
 def loop_inliers(poses: np.ndarray, prior: tuple[np.ndarray, np.ndarray], known: list[Constraint],
@@ -105,11 +128,14 @@ def loop_inliers(poses: np.ndarray, prior: tuple[np.ndarray, np.ndarray], known:
     graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*map(float, prior[0])),
                                      gtsam.noiseModel.Diagonal.Sigmas(np.asarray(prior[1], float))))
     known_indices = [0]
-    for a, b in zip(kept[:-1], kept[1:]):
-        links = [chain[k] for k in range(a, b)]
-        z, cov = fold_chain(np.array([c.measurement for c in links]),
-                            np.array([_inverse_psd(c.information) for c in links]))
-        graph.add(_between(a, b, z, _inverse_psd(cov)))
+    steps = np.array([chain[k].measurement for k in range(n - 1)]).reshape(-1, 3)
+    step_covs = _inverse_psd(np.array([chain[k].information for k in range(n - 1)]).reshape(-1, 3, 3))
+    bounds = np.asarray(kept, dtype=np.int64)
+    folded, folded_cov = np.empty((len(kept) - 1, 3)), np.empty((len(kept) - 1, 3, 3))
+    _fold(np.ascontiguousarray(steps), np.ascontiguousarray(step_covs), bounds, folded, folded_cov)
+    folded_info = _inverse_psd(folded_cov)
+    for s, (a, b) in enumerate(zip(kept[:-1], kept[1:])):
+        graph.add(_between(a, b, folded[s], folded_info[s]))
         known_indices.append(graph.size() - 1)
     for c in other:
         graph.add(_between(c.i, c.j, c.measurement, c.information))
@@ -122,6 +148,7 @@ def loop_inliers(poses: np.ndarray, prior: tuple[np.ndarray, np.ndarray], known:
         start.insert(X(k), gtsam.Pose2(*map(float, poses[k])))
     params = gtsam.GncLMParams()
     params.setLossType(gtsam.GncLossType.TLS)
+    params.setLambdaStep(GNC_STEP)
     params.setKnownInliers(known_indices)
     gnc = gtsam.GncLMOptimizer(graph, start, params)
     gnc.setInlierCostThresholds(0.5 * inlier_chi2)         # a factor's error is half its chi2

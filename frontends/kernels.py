@@ -1,0 +1,42 @@
+"""Loading the compiled (numba) kernels before the first measurement needs them.
+
+Each kernel is compiled on its first call and cached on disk (``__pycache__``), so a fresh
+install compiles for a minute once, and every later process loads them in about a second. A
+service calls :func:`load_kernels` at start-up, so that no session's first scans wait for it;
+benchmarks call it before their clocks start.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def load_kernels() -> float:
+    """Run every compiled kernel once on a small synthetic scan; returns the seconds it took."""
+    from frontends.correlative import build_likelihood_grid, search
+    from frontends.icp import match
+    from frontends.lines import extract_segments
+    from frontends.point_grid import PointGrid
+    from frontends.submap import assemble_reference, orient_scan
+
+    log.info("loading compiled kernels (the first start after an install compiles them, about a minute)")
+    t0 = time.perf_counter()
+    # A 4 x 3 m room seen from inside, 181 beams over 360°
+    angles = np.linspace(-np.pi, np.pi, 181)
+    c, s = np.cos(angles), np.sin(angles)
+    with np.errstate(divide="ignore"):
+        ranges = np.minimum(np.where(c != 0, 2.0 / np.abs(c), np.inf), np.where(s != 0, 1.5 / np.abs(s), np.inf))
+    points = np.column_stack([ranges * c, ranges * s])
+    scan = orient_scan(points, angles[1] - angles[0], np.zeros(3), 0.05)
+    reference = assemble_reference(np.zeros((2, 3)), [scan, scan], 0.025)
+    match(scan.points, reference, np.array([0.02, -0.01, 0.01]))
+    PointGrid.build(points).query(points, 0.1)
+    search(scan.points, build_likelihood_grid(reference.points, 0.05, 0.05, 1.0), np.zeros(3), 0.2, 0.05)
+    extract_segments(points, ranges, angles[1] - angles[0])
+    seconds = time.perf_counter() - t0
+    log.info("compiled kernels loaded", extra={"seconds": round(seconds, 3)})
+    return seconds
