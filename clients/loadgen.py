@@ -14,9 +14,8 @@ Reported: batch POST and map GET latencies (p50, p99, max), errors (any reply
 other than the expected 2xx, or no reply), throughput (scans acknowledged per
 second while posting, and scans processed per second until every robot's flush
 returned), the server's peak resident memory (VmHWM of /proc/<pid>/status), and the peak
-of the memory the server and every process under it hold together (its forkserver and the
-sessions' frontend processes, graph.offload), as the sum of their proportional set sizes
-sampled every quarter second, so that pages they share count once.
+of the memory the server and every process under it hold together, as the sum of their
+proportional set sizes sampled every quarter second, so that pages they share count once.
 Requests are bounded: robots x batches POSTs, at most that many map GETs, one
 flush per robot; the bench stops by itself.
 """
@@ -279,7 +278,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"map.png GET p50 {r['map_p50_ms']} ms  p99 {r['map_p99_ms']} ms  max {r['map_max_ms']} ms",
         f"throughput  {r['ack_scans_per_s']} scans/s acknowledged, {r['processed_scans_per_s']} scans/s processed "
         f"({r['scans_processed']} of {r['scans_acknowledged']})",
-        f"server peak RSS {r['server_peak_rss_mb']} MiB; with its frontend processes "
+        f"server peak RSS {r['server_peak_rss_mb']} MiB; with every process under it "
         f"({r['peak_processes']} processes at most) {r['total_peak_pss_mb']} MiB PSS at peak",
     ])
 

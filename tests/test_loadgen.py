@@ -27,8 +27,8 @@ def test_robots_against_a_running_server_with_a_key(tmp_path):
     assert report["scans_acknowledged"] == report["scans_processed"] == 60
     assert 0 < report["post_p50_ms"] <= report["post_p99_ms"] <= report["post_max_ms"]
     assert report["server_peak_rss_mb"] > 50
-    # the server, its forkserver and a frontend process per session (graph.offload)
-    assert report["peak_processes"] >= 2 + 3
+    # every session runs in the server's own process: no child processes under it
+    assert report["peak_processes"] == 1
     assert report["total_peak_pss_mb"] > 50
 
 
