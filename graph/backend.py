@@ -15,7 +15,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from graph.errors import GraphError
-from graph.loop_outliers import Constraint, chi2_at, loop_inliers
+from graph.loop_outliers import Constraint, between_chi2, loop_inliers
 from graph.line_factors import (FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, HUBER_SCALE, landmark_line,
                                 pose_line_factor)
 
@@ -40,9 +40,12 @@ def gaussian_from_information(information: np.ndarray) -> gtsam.noiseModel.Base:
 
 
 BATCH_MAX_ITERATIONS = 50
-# A batch stops once an iteration lowers the error by less than this fraction: from iSAM2's estimate
-# the last per cent of a robust graph's error takes as many iterations as the first 99
-BATCH_RELATIVE_TOLERANCE = 1e-5
+# A batch stops once an iteration lowers the error by less than this fraction. While mapping, 1e-3:
+# from iSAM2's estimate the last tenth of a per cent of a robust graph's error takes as many
+# iterations as the rest, and iSAM2 goes on from the batch at every keyframe; the final estimate
+# (``final=True``) is converged to 1e-5.
+BATCH_RELATIVE_TOLERANCE = 1e-3
+FINAL_RELATIVE_TOLERANCE = 1e-5
 
 
 def gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int = 50,
@@ -90,6 +93,7 @@ class PoseGraph:
         self._new_values = gtsam.Values()
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._records: list[FactorRecord] = []
+        self._loop_arrays: tuple | None = None   # the loops' (i, j, measurement, information) stacked, when read
         self._record_factors: list[gtsam.NonlinearFactor] = []   # the factor of each record
         self._other_factors: list[gtsam.NonlinearFactor] = []    # prior, lines, spots
         self._retracted: list[tuple[FactorRecord, gtsam.NonlinearFactor]] = []   # loops out of the graph
@@ -163,6 +167,8 @@ class PoseGraph:
         self._new_factors.add(f)
         self._all_factors.add(f)
         self._records.append(FactorRecord(i, j, np.asarray(measurement, float), info, kind, robust))
+        if kind == "loop":
+            self._loop_arrays = None
         self._record_factors.append(f)
 
     def add_line_landmark(self, k: int, initial: gtsam.Pose2) -> None:
@@ -223,23 +229,24 @@ class PoseGraph:
         self.optimise_s += dt
         self.last_update_ms = 1e3 * dt
 
-    def reoptimise_batch(self, start: gtsam.Values | None = None) -> None:
+    def reoptimise_batch(self, start: gtsam.Values | None = None, final: bool = False) -> None:
         """Levenberg-Marquardt over the whole graph from the current estimate (or ``start``), then
         restart iSAM2 on it.
 
         Used when a loop closure lands: iSAM2's incremental relinearisation can
-        lag behind a large correction.
+        lag behind a large correction. ``final``: converged tightly (the session settles).
         """
         if self._new_factors.size():
             self.update()
         t0 = time.perf_counter()
         start = self._estimate if start is None else start
+        tolerance = FINAL_RELATIVE_TOLERANCE if final else BATCH_RELATIVE_TOLERANCE
         if self._python_factors:
-            result = gauss_newton(self._all_factors, start, BATCH_MAX_ITERATIONS, BATCH_RELATIVE_TOLERANCE)
+            result = gauss_newton(self._all_factors, start, BATCH_MAX_ITERATIONS, tolerance)
         else:
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(BATCH_MAX_ITERATIONS)
-            params.setRelativeErrorTol(BATCH_RELATIVE_TOLERANCE)
+            params.setRelativeErrorTol(tolerance)
             result = gtsam.LevenbergMarquardtOptimizer(self._all_factors, start, params).optimize()
         self._isam = gtsam.ISAM2(self._params)
         self._isam.update(self._all_factors, result)
@@ -249,9 +256,16 @@ class PoseGraph:
 
     def loop_chi2(self) -> dict[tuple[int, int], float]:
         """{(i, j): squared Mahalanobis residual at the current estimate} of every loop closure."""
-        loops = [rec for rec in self._records if rec.kind == "loop"]
-        chi2 = chi2_at([Constraint(r.i, r.j, r.measurement, r.information) for r in loops], self.poses())
-        return {(r.i, r.j): float(c) for r, c in zip(loops, chi2)}
+        if self._loop_arrays is None:
+            loops = [rec for rec in self._records if rec.kind == "loop"]
+            self._loop_arrays = (np.array([r.i for r in loops], dtype=np.int64), np.array([r.j for r in loops], dtype=np.int64),
+                                 np.array([r.measurement for r in loops]).reshape(-1, 3),
+                                 np.array([r.information for r in loops]).reshape(-1, 3, 3))
+        i, j, z, info = self._loop_arrays
+        if not i.size:
+            return {}
+        chi2 = between_chi2(i, j, z, info, self.poses())
+        return {(a, b): c for a, b, c in zip(i.tolist(), j.tolist(), chi2.tolist())}
 
     def retracted_loops(self) -> list[tuple[int, int]]:
         """(i, j) of the loop closures out of the graph (``retract_outlier_loops``)."""
@@ -293,6 +307,7 @@ class PoseGraph:
             kept += [c for c, ok in zip(candidates, inlier) if ok]
             self._retracted = [c for c, ok in zip(candidates, inlier) if not ok]
             self._records = [rec for rec, _ in kept]
+            self._loop_arrays = None
             self._record_factors = [f for _, f in kept]
             self._all_factors = gtsam.NonlinearFactorGraph()
             for f in self._other_factors + self._record_factors:

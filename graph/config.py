@@ -334,7 +334,8 @@ class SessionConfig(_Strict):
     odometry_noise: OdometryNoise = Field(default_factory=OdometryNoise)
     wheels: WheelConfig = Field(default_factory=WheelConfig)
     background: bool = Field(
-        False, description="accepted and ignored: every frontend job runs in the session's own thread")
+        True, description="verify each keyframe's loop candidate in a thread of its own while the session goes on "
+                          "(it lands at the next keyframe); off: in the session's thread. The map is the same either way")
     odometry_calibration: bool = Field(
         True, description="learn and remove systematic odometry error (scale, turn scale, drift) from scan matching")
     fusion: FusionMode = FusionMode.ci

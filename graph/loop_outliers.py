@@ -55,17 +55,13 @@ def pose2_logmap(poses: np.ndarray) -> np.ndarray:
     return np.column_stack([vx, vy, w])
 
 
-def chi2_at(constraints: list[Constraint], poses: np.ndarray) -> np.ndarray:
-    """(m,) squared Mahalanobis residual of each constraint at keyframe poses (n, 3): eᵀ Λ e with
-    e = Logmap(z⁻¹ (x_i⁻¹ x_j)), as GTSAM's BetweenFactorPose2 defines its error."""
-    if not constraints:
-        return np.zeros(0)
-    i = np.array([c.i for c in constraints])
-    j = np.array([c.j for c in constraints])
-    z = np.array([c.measurement for c in constraints])
-    info = np.array([c.information for c in constraints])
-    e = pose2_logmap(between(z, between(poses[i], poses[j])))
-    return np.einsum("mi,mij,mj->m", e, info, e)
+def between_chi2(i: np.ndarray, j: np.ndarray, measurements: np.ndarray, information: np.ndarray,
+                 poses: np.ndarray) -> np.ndarray:
+    """(m,) squared Mahalanobis residual of relative-pose constraints at keyframe poses (n, 3): eᵀ Λ e with
+    e = Logmap(z⁻¹ (x_i⁻¹ x_j)), as GTSAM's BetweenFactorPose2 defines its error. Keyframes i, j (m,),
+    measurements (m, 3), information (m, 3, 3)."""
+    e = pose2_logmap(between(measurements, between(poses[i], poses[j])))
+    return np.einsum("mi,mij,mj->m", e, information, e)
 
 
 def fold_chain(measurements: np.ndarray, covariances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -3,10 +3,16 @@
 graph.loops decides (candidates, verification by scan matching, gates); this room applies its
 decisions to the pose graph: robust loop factors, a batch re-optimisation when a loop moves the
 estimate far, and -- paced -- the retraction of loops the rest of the graph contradicts.
+
+A keyframe's verification runs in a thread of its own while the session goes on with the next
+keyframe's scans (its compiled kernels release the GIL), and lands at that next keyframe: its
+outcome is collected at a fixed point, so the map is the same whether it ran in the thread or in
+the session's (``background: false``).
 """
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
@@ -26,12 +32,13 @@ class LoopSearch:
     # in full this often, and in between only the newest keyframes are read (older estimates move
     # when a loop lands, and then the copy is read afresh)
     POSES_REFRESH_KEYFRAMES = 10
-    # iSAM2 updates after a loop lands, beyond the keyframe's own: a loop's correction spreads
-    # over more than one Gauss-Newton step
-    EXTRA_ITERATIONS = 2
 
-    def __init__(self, cfg: LoopClosure, icp, covariance_inflation: float, graph: PoseGraph, track: KeyframeTrack):
+    def __init__(self, cfg: LoopClosure, icp, covariance_inflation: float, graph: PoseGraph, track: KeyframeTrack,
+                 background: bool = True):
         self.cfg = cfg
+        self._background = background
+        self._executor: ThreadPoolExecutor | None = None
+        self._inflight: tuple | None = None   # (job, future outcome, poses and drift it was proposed from)
         self.closer = LoopCloser(cfg, icp, covariance_inflation)
         self._graph = graph
         self._track = track
@@ -48,19 +55,56 @@ class LoopSearch:
 
     def keyframe(self, k: int, points_base: np.ndarray, estimate: np.ndarray) -> bool:
         """Keyframe k (its points (m, 2), base frame; its initial estimate (3,)) is in the graph, not yet
-        optimised: look for a loop and add it. True when loops were added: then ``land`` optimises,
-        else the caller's plain update does."""
+        optimised: the previous keyframe's search lands, and keyframe k's is proposed and handed to the
+        verification thread. True when loops were added: then ``land`` optimises, else the caller's
+        plain update does."""
         t0 = time.perf_counter()
+        loops = self._collect()
         track = self._track
         poses = self._search_poses(k, estimate)
         j = self.closer.propose(k, poses, track.path_m, track.drift_var)
-        found = None
         if j is not None:
             job = self.closer.prepare(j, k, poses, track.chain, track.drift_var, track.scans, points_base)
             if job is not None:
-                found = self.closer.finish(job, self.closer.verifier.run(job))
-        loops = self.closer.gate(found, poses, track.drift_var) if found is not None else []
+                self._inflight = (job, self._submit(job), poses, track.drift_var)
         self._poses = None if loops else poses[:k]      # a loop moves old keyframes: read them afresh
+        self._add(loops)
+        self.seconds["loop_search"] += time.perf_counter() - t0
+        return bool(loops)
+
+    def flush(self) -> bool:
+        """Land the search still in flight (the session settles); True when loops were added."""
+        loops = self._collect()
+        if loops:
+            self._poses = None
+            self._add(loops)
+        return bool(loops)
+
+    def close(self) -> None:
+        """Stop the verification thread (a search in flight is dropped)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+
+    def _submit(self, job) -> Future:
+        if not self._background:
+            done: Future = Future()
+            done.set_result(self.closer.verifier.run(job))
+            return done
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cairn-loops")
+        return self._executor.submit(self.closer.verifier.run, job)
+
+    def _collect(self) -> list:
+        """The search in flight, booked and gated against the estimate it was proposed from."""
+        if self._inflight is None:
+            return []
+        job, future, poses, drift = self._inflight
+        self._inflight = None
+        found = self.closer.finish(job, future.result())
+        return self.closer.gate(found, poses, drift) if found is not None else []
+
+    def _add(self, loops) -> None:
         self._big = False
         for m in loops:
             info = inverse_psd(start_to_end_frame(m.measurement, m.covariance))
@@ -68,17 +112,17 @@ class LoopSearch:
             err = m.measurement - m.guess
             self._big |= bool(np.hypot(err[0], err[1]) > self.cfg.batch_after_m
                               or abs(wrap_angle(err[2])) > self.cfg.batch_after_rad)
-        self.seconds["loop_search"] += time.perf_counter() - t0
-        return bool(loops)
 
     def land(self) -> None:
-        """Optimise after the loops ``keyframe`` added: a batch when one moves the estimate far, iSAM2
-        with extra iterations otherwise; then look for loops the graph contradicts."""
+        """Optimise after the loops ``keyframe`` added: a batch when one moves the estimate far, else the
+        keyframe's own iSAM2 update (the next keyframes' updates carry its correction on; two more
+        iterations at once changed no figure of the shared logs' replicated matrix); then look for
+        loops the graph contradicts."""
         t0 = time.perf_counter()
         if self._big:
             self._graph.reoptimise_batch()
         else:
-            self._graph.update(extra_iterations=self.EXTRA_ITERATIONS)
+            self._graph.update()
         self.retract_contradicted()
         self.seconds["optimisation"] += time.perf_counter() - t0
 

@@ -65,7 +65,7 @@ class SlamPipeline:
         self._sequential = SequentialMatching(c)
         matching = c.fusion is not FusionMode.odometry
         self._loops = LoopSearch(c.loop_closure, self._sequential.icp, c.scan_matching.covariance_inflation,
-                                 self._graph, self._track)
+                                 self._graph, self._track, background=c.background)
         self._search_loops = c.loop_closure.enabled and matching
         self._lines = LineLandmarks(c.lines, self._base2laser, self._graph) if c.lines.enabled and matching else None
         self._spots = SpotAssociator(c.spots)
@@ -201,6 +201,8 @@ class SlamPipeline:
         """The session is idle: settle loop conflicts left waiting; refine the map if the config asks
         (graph.refinement), keyframes not yet refined."""
         t0 = time.perf_counter()
+        if self._search_loops and self._loops.flush():
+            self._loops.land()
         if self._graph.pending:
             self._graph.update()
         if self._search_loops:
@@ -220,11 +222,15 @@ class SlamPipeline:
             self._graph.add_between(r.j, r.k, r.measurement, inverse_psd(start_to_end_frame(r.measurement, r.covariance)),
                                     "refinement", robust=True)
         if constraints:
-            self._graph.reoptimise_batch()
+            self._graph.reoptimise_batch(final=True)
             self._loops.estimate_moved()
         c.refinement_constraints += len(constraints)
         c.refinement_corridor += sum(r.corridor for r in constraints)
         self._add_time("refinement", t0)
+
+    def close(self) -> None:
+        """Stop the loop search's verification thread (the session ends)."""
+        self._loops.close()
 
     def line_landmarks(self) -> dict[int, np.ndarray]:
         """{k: (ρ m, α rad)} optimised line landmarks, map frame (empty unless lines are enabled)."""
