@@ -26,11 +26,10 @@ noise does not lengthen it either.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from frontends.pose2d import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -57,16 +56,20 @@ class OdometryCalibrator:
     @property
     def scale(self) -> float:
         """s in d_true = s d_odom: the inverse of the fitted odometry metres per metre k."""
-        return float(np.clip(self._t[0] / self._t[1], *self.limits.scale_range))
+        lo, hi = self.limits.scale_range
+        return min(max(float(self._t[0] / self._t[1]), lo), hi)
 
     @property
     def turn(self) -> tuple[float, float]:
         """(a, b) in dθ_true = a dθ_odom + b |d_odom|, from the fitted dθ_odom = α dθ + β |d|."""
-        alpha, beta = np.linalg.solve(self._r_A, self._r_b)
+        (p, q), (r, t) = self._r_A.tolist()
+        u, v = self._r_b.tolist()
+        det = p * t - q * r                     # the regularised normal equations are positive definite
+        alpha, beta = (t * u - q * v) / det, (p * v - r * u) / det
         lo, hi = self.limits.scale_range
         m = self.limits.max_drift_rad_per_m
-        a = float(np.clip(1.0 / alpha if alpha > 0 else 1.0, lo, hi))
-        return a, float(np.clip(-beta * self.scale * a, -m, m))
+        a = min(max(1.0 / alpha if alpha > 0 else 1.0, lo), hi)
+        return a, min(max(-beta * self.scale * a, -m), m)
 
     @property
     def active(self) -> bool:
@@ -95,8 +98,8 @@ class OdometryCalibrator:
             return d.copy()
         s = self.scale
         a, b = self.turn
-        dist = float(np.hypot(d[0], d[1]))
-        return np.array([s * d[0], s * d[1], float(wrap_angle(a * d[2] + b * dist))])
+        x, y, th = d.tolist()
+        return np.array([s * x, s * y, (a * th + b * math.hypot(x, y) + math.pi) % (2.0 * math.pi) - math.pi])
 
     def summary(self) -> dict:
         a, b = self.turn

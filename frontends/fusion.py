@@ -13,12 +13,12 @@ cleanly.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-
-from frontends.pose2d import wrap_angle
+from numba import njit
 
 
 class CiCriterion(str, Enum):
@@ -39,33 +39,51 @@ def covariance_intersection(a, info_a, b, info_b, criterion: CiCriterion = CiCri
 
     The heading is fused as a difference about b, so wrapping cannot bite.
     """
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    ia, ib = np.asarray(info_a, float), np.asarray(info_b, float)
+    a, b = np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b, dtype=float)
+    ia, ib = np.ascontiguousarray(info_a, dtype=float), np.ascontiguousarray(info_b, dtype=float)
+    z, pzz, izz = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
+    w = _fuse(a, ia, b, ib, criterion is CiCriterion.trace, z, pzz, izz)
+    return FusedEstimate(mean=z, covariance=pzz, information=izz, omega=w)
 
-    # Evaluate the criterion on a grid of w at once, then refine by a parabola
-    grid = np.linspace(0.0, 1.0, 41)
-    costs = _criterion(grid, ia, ib, criterion)
+
+@njit(cache=True, nogil=True)
+def _criterion(w, ia, ib, trace):
+    """trace(Pzz) or log det(Pzz) at weight w, from Izz's determinant and adjugate (Pzz = Izz⁻¹);
+    inf where Izz is singular (its smallest eigenvalue below 1e-12 of its largest)."""
+    m = w * ia + (1.0 - w) * ib
+    a, b, c, d, e, f = m[0, 0], 0.5 * (m[0, 1] + m[1, 0]), 0.5 * (m[0, 2] + m[2, 0]), m[1, 1], \
+        0.5 * (m[1, 2] + m[2, 1]), m[2, 2]
+    minors = (d * f - e * e) + (a * f - c * c) + (a * d - b * b)
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    largest = a + d + f                      # at least the largest eigenvalue
+    # det = λ1 λ2 λ3 and the sum of the principal minors bounds λ2 λ3 + ..., so λ_min ≥ det / minors
+    if not det > 0.0 or det <= 1e-12 * largest * minors:
+        return np.inf
+    return minors / det if trace else -math.log(det)
+
+
+@njit(cache=True, nogil=True)
+def _fuse(a, ia, b, ib, trace, z, pzz, izz):
+    """CI's weight on a grid of 41, refined by a parabola through the best three; fills the fused
+    mean z (3,), covariance and information (3, 3); returns the weight of a."""
+    n = 41
+    costs = np.empty(n)
+    for k in range(n):
+        costs[k] = _criterion(k / (n - 1.0), ia, ib, trace)
     k = int(np.argmin(costs))
-    w = float(grid[k])
-    if 0 < k < grid.size - 1 and np.all(np.isfinite(costs[k - 1:k + 2])):
-        c0, c1, c2 = costs[k - 1:k + 2]
+    step = 1.0 / (n - 1.0)
+    w = k * step
+    if 0 < k < n - 1 and math.isfinite(costs[k - 1]) and math.isfinite(costs[k]) and math.isfinite(costs[k + 1]):
+        c0, c1, c2 = costs[k - 1], costs[k], costs[k + 1]
         denom = c0 - 2.0 * c1 + c2
         if denom > 0:
-            w = float(np.clip(w + 0.5 * (grid[1] - grid[0]) * (c0 - c2) / denom, grid[k - 1], grid[k + 1]))
-    izz = w * ia + (1.0 - w) * ib
-    pzz = np.linalg.inv(izz)
+            w = min(max(w + 0.5 * step * (c0 - c2) / denom, (k - 1) * step), (k + 1) * step)
+    izz[:, :] = w * ia + (1.0 - w) * ib
+    p = np.linalg.inv(izz)
     d = a - b
-    d[2] = float(wrap_angle(d[2]))
-    z = b + pzz @ (w * ia @ d)          # eq. (4) written about b
-    z[2] = float(wrap_angle(z[2]))
-    return FusedEstimate(mean=z, covariance=0.5 * (pzz + pzz.T), information=izz, omega=w)
-
-
-def _criterion(ws: np.ndarray, ia: np.ndarray, ib: np.ndarray, criterion: CiCriterion) -> np.ndarray:
-    """trace(Pzz) or log det(Pzz) for each w in ``ws``; inf where Izz is singular."""
-    izz = ws[:, None, None] * ia + (1.0 - ws)[:, None, None] * ib
-    evals = np.linalg.eigvalsh(izz)
-    bad = evals[:, 0] <= 1e-12 * np.maximum(evals[:, -1], 1e-300)
-    evals = np.maximum(evals, 1e-300)
-    out = np.sum(1.0 / evals, axis=1) if criterion is CiCriterion.trace else -np.sum(np.log(evals), axis=1)
-    return np.where(bad, np.inf, out)
+    d[2] = (d[2] + math.pi) % (2.0 * math.pi) - math.pi
+    # eq. (4) written about b
+    z[:] = b + p @ (w * (ia @ d))
+    z[2] = (z[2] + math.pi) % (2.0 * math.pi) - math.pi
+    pzz[:, :] = 0.5 * (p + p.T)
+    return w

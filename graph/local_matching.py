@@ -11,6 +11,7 @@ import logging
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numba import njit
 
 from frontends.correlative import build_likelihood_grid
 from frontends.correlative import search as correlative_search
@@ -32,8 +33,15 @@ def icp_params(sm: ScanMatching) -> IcpParams:
 
 def inverse_psd(cov: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric PSD matrix with its eigenvalues floored at 1e-12."""
+    out = np.empty(np.shape(cov))
+    _inverse_psd(np.ascontiguousarray(cov, dtype=float), out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _inverse_psd(cov, out):
     evals, evecs = np.linalg.eigh(0.5 * (cov + cov.T))
-    return (evecs / np.maximum(evals, 1e-12)) @ evecs.T
+    out[:, :] = (evecs / np.maximum(evals, 1e-12)) @ evecs.T
 
 
 @dataclass

@@ -57,10 +57,11 @@ def refinement_constraints(poses: np.ndarray, scans: list[OrientedScan], keyfram
     placed = _ScansInMap(poses, scans)
     out = []
     for k in keyframes:
-        near = [i for i in tree.query_ball_point(poses[k, :2], cfg.radius_m) if abs(i - k) > cfg.min_gap_keyframes]
-        if len(near) < cfg.min_neighbours:
+        near = np.asarray(tree.query_ball_point(poses[k, :2], cfg.radius_m), dtype=np.int64)
+        near = np.sort(near[np.abs(near - k) > cfg.min_gap_keyframes])
+        if near.size < cfg.min_neighbours:
             continue
-        j = min(near, key=lambda i: float(np.hypot(*(poses[i, :2] - poses[k, :2]))))
+        j = int(near[np.argmin(np.hypot(*(poses[near, :2] - poses[k, :2]).T))])
         try:
             res = match(scans[k].points, placed.reference(near, cfg.voxel_m), poses[k], icp)
         except DegenerateMatch:
@@ -101,6 +102,8 @@ class _ScansInMap:
         self.normals = np.column_stack([c * nrm[:, 0] - s * nrm[:, 1], s * nrm[:, 0] + c * nrm[:, 1]])
         self.planar = np.concatenate([sc.planar for sc in scans])
 
-    def reference(self, keyframes: list[int], voxel_m: float) -> ReferenceCloud:
-        rows = np.concatenate([np.arange(self._starts[i], self._starts[i + 1]) for i in keyframes])
+    def reference(self, keyframes: np.ndarray, voxel_m: float) -> ReferenceCloud:
+        """The local map of keyframes (increasing), thinned to a voxel each."""
+        starts, ends = self._starts[keyframes], self._starts[keyframes + 1]
+        rows = np.repeat(ends - np.cumsum(ends - starts), ends - starts) + np.arange(int((ends - starts).sum()))
         return merged_reference(self.points[rows], self.normals[rows], self.planar[rows], voxel_m)
