@@ -49,16 +49,21 @@ def covariance_intersection(a, info_a, b, info_b, criterion: CiCriterion = CiCri
 @njit(cache=True, nogil=True)
 def _criterion(w, ia, ib, trace):
     """trace(Pzz) or log det(Pzz) at weight w, from Izz's determinant and adjugate (Pzz = Izz⁻¹);
-    inf where Izz is singular (its smallest eigenvalue below 1e-12 of its largest)."""
+    inf where Izz is singular: its smallest eigenvalue at most 1e-12 of its largest."""
     m = w * ia + (1.0 - w) * ib
     a, b, c, d, e, f = m[0, 0], 0.5 * (m[0, 1] + m[1, 0]), 0.5 * (m[0, 2] + m[2, 0]), m[1, 1], \
         0.5 * (m[1, 2] + m[2, 1]), m[2, 2]
     minors = (d * f - e * e) + (a * f - c * c) + (a * d - b * b)
     det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
-    largest = a + d + f                      # at least the largest eigenvalue
-    # det = λ1 λ2 λ3 and the sum of the principal minors bounds λ2 λ3 + ..., so λ_min ≥ det / minors
-    if not det > 0.0 or det <= 1e-12 * largest * minors:
-        return np.inf
+    # det / minors is at most the smallest eigenvalue and the trace at least the largest, so only
+    # when their ratio is small can Izz be singular: then the eigenvalues decide
+    if not det > 1e-6 * (a + d + f) * minors:
+        evals = np.linalg.eigvalsh(0.5 * (m + m.T))
+        if evals[0] <= 1e-12 * max(evals[-1], 1e-300):
+            return np.inf
+        if trace:
+            return 1.0 / max(evals[0], 1e-300) + 1.0 / max(evals[1], 1e-300) + 1.0 / max(evals[2], 1e-300)
+        return -(math.log(max(evals[0], 1e-300)) + math.log(max(evals[1], 1e-300)) + math.log(max(evals[2], 1e-300)))
     return minors / det if trace else -math.log(det)
 
 

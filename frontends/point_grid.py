@@ -43,13 +43,8 @@ class PointGrid:
         pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
         if pts.shape[0] == 0:
             return cls(pts, np.zeros(2), cell_m, 1, 1, np.zeros(2, np.int32), np.zeros(0, np.int32))
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        cell_m = max(cell_m, float((hi - lo).max()) / (MAX_SIDE_CELLS - 1))
-        width, height = (int(v) + 1 for v in np.floor((hi - lo) / cell_m))
-        starts = np.zeros(width * height + 1, np.int32)
-        order = np.empty(pts.shape[0], np.int32)
-        _bucket(pts, lo[0], lo[1], cell_m, width, height, starts, order)
-        return cls(pts, lo, cell_m, width, height, starts, order)
+        lo_x, lo_y, cell_m, width, height, starts, order = _build(pts, float(cell_m), MAX_SIDE_CELLS)
+        return cls(pts, np.array([lo_x, lo_y]), cell_m, width, height, starts, order)
 
     def query(self, queries: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
         """(distance (n,), index (n,)) of each query's nearest point within ``radius_m``; (inf, -1) if none."""
@@ -102,6 +97,22 @@ def nearest(qx, qy, points, ox, oy, cell_m, width, height, starts, order, radius
         if best >= 0 and best_d2 <= reach * reach:
             break
     return best, best_d2
+
+
+@njit(cache=True, nogil=True)
+def _build(points, cell_m, max_side):
+    """The grid of points (m >= 1, 2): (origin x, y, cell side, width, height, starts, order)."""
+    lo_x, lo_y, hi_x, hi_y = points[0, 0], points[0, 1], points[0, 0], points[0, 1]
+    for i in range(1, points.shape[0]):
+        lo_x, hi_x = min(lo_x, points[i, 0]), max(hi_x, points[i, 0])
+        lo_y, hi_y = min(lo_y, points[i, 1]), max(hi_y, points[i, 1])
+    cell_m = max(cell_m, max(hi_x - lo_x, hi_y - lo_y) / (max_side - 1))
+    width = int(math.floor((hi_x - lo_x) / cell_m)) + 1
+    height = int(math.floor((hi_y - lo_y) / cell_m)) + 1
+    starts = np.zeros(width * height + 1, np.int32)
+    order = np.empty(points.shape[0], np.int32)
+    _bucket(points, lo_x, lo_y, cell_m, width, height, starts, order)
+    return lo_x, lo_y, cell_m, width, height, starts, order
 
 
 @njit(cache=True, nogil=True)

@@ -71,12 +71,12 @@ def voxel_indices(points: np.ndarray, voxel_m: float, first: np.ndarray | None =
         return np.arange(n)
     pts = np.ascontiguousarray(points, dtype=float)
     preferred = np.zeros(0, np.bool_) if first is None else np.ascontiguousarray(first, dtype=np.bool_)
-    keep = _first_in_voxel(pts, float(voxel_m), preferred)
+    keep = first_in_voxel(pts, float(voxel_m), preferred)
     return np.arange(n) if keep is None else keep
 
 
 @njit(cache=True, nogil=True)
-def _first_in_voxel(points, voxel_m, preferred):
+def first_in_voxel(points, voxel_m, preferred):
     """Increasing indices of the first point in each voxel (cells anchored at the origin), points
     marked ``preferred`` (when given) met first; None when the voxels cannot be keyed in 62 bits."""
     n = points.shape[0]

@@ -9,7 +9,7 @@ from numba import njit
 
 from frontends.icp import ReferenceCloud, reference_from_oriented
 from frontends.pose2d import transform_points
-from frontends.scan import scan_normals, voxel_indices
+from frontends.scan import first_in_voxel, scan_normals, voxel_indices
 
 
 @dataclass(frozen=True)
@@ -42,32 +42,53 @@ def assemble_reference(anchor2scans: np.ndarray, scans: list[OrientedScan], voxe
     """One reference cloud, in the anchor frame, from scans with poses anchor2scans (k, 3)."""
     poses = np.ascontiguousarray(anchor2scans, dtype=float).reshape(-1, 3)
     sizes = np.array([sc.size for sc in scans], dtype=np.int64)
-    pts = np.concatenate([sc.points for sc in scans]) if scans else np.zeros((0, 2))
-    nrm = np.concatenate([sc.normals for sc in scans]) if scans else np.zeros((0, 2))
-    pla = np.concatenate([sc.planar for sc in scans]) if scans else np.zeros(0, bool)
-    placed_pts, placed_nrm = np.empty_like(pts), np.empty_like(nrm)
-    _place(pts, nrm, sizes, poses, placed_pts, placed_nrm)
-    return merged_reference(placed_pts, placed_nrm, pla, voxel_m)
+    if not scans or not sizes.sum():
+        return reference_from_oriented(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool))
+    pts = np.concatenate([sc.points for sc in scans])
+    nrm = np.concatenate([sc.normals for sc in scans])
+    pla = np.concatenate([sc.planar for sc in scans])
+    return reference_from_oriented(*_merge(pts, nrm, pla, sizes, poses, float(voxel_m)))
 
 
 @njit(cache=True, nogil=True)
-def _place(points, normals, sizes, poses, out_points, out_normals):
-    """Points and normals of consecutive scans (``sizes`` rows each) moved by their poses (k, 3)."""
+def _merge(points, normals, planar, sizes, poses, voxel_m):
+    """merged_reference of consecutive scans (``sizes`` rows each) placed by their poses (k, 3)."""
+    placed_pts, placed_nrm = np.empty_like(points), np.empty_like(normals)
     row = 0
     for k in range(sizes.shape[0]):
         c, s = math.cos(poses[k, 2]), math.sin(poses[k, 2])
         tx, ty = poses[k, 0], poses[k, 1]
         for i in range(row, row + sizes[k]):
             px, py = points[i, 0], points[i, 1]
-            out_points[i, 0], out_points[i, 1] = tx + c * px - s * py, ty + s * px + c * py
+            placed_pts[i, 0], placed_pts[i, 1] = tx + c * px - s * py, ty + s * px + c * py
             nx, ny = normals[i, 0], normals[i, 1]
-            out_normals[i, 0], out_normals[i, 1] = c * nx - s * ny, s * nx + c * ny
+            placed_nrm[i, 0], placed_nrm[i, 1] = c * nx - s * ny, s * nx + c * ny
         row += sizes[k]
+    return _thin(placed_pts, placed_nrm, planar, voxel_m)
+
+
+@njit(cache=True, nogil=True)
+def _thin(points, normals, planar, voxel_m):
+    """One point per voxel, line-like points first (they win their voxel, and lead the output)."""
+    keep = first_in_voxel(points, voxel_m, planar)
+    if keep is None:
+        keep = np.arange(points.shape[0])
+    n = keep.shape[0]
+    out_pts, out_nrm, out_pla = np.empty((n, 2)), np.empty((n, 2)), np.empty(n, np.bool_)
+    k = 0
+    for want in (True, False):
+        for i in keep:
+            if planar[i] == want:
+                out_pts[k], out_nrm[k], out_pla[k] = points[i], normals[i], want
+                k += 1
+    return out_pts, out_nrm, out_pla
 
 
 def merged_reference(points: np.ndarray, normals: np.ndarray, planar: np.ndarray, voxel_m: float) -> ReferenceCloud:
     """One reference cloud from oriented points already in one frame, thinned to a voxel each;
     line-like points win their voxel, and come first."""
-    keep = voxel_indices(points, voxel_m, first=planar)
-    keep = keep[np.argsort(~planar[keep], kind="stable")]
-    return reference_from_oriented(points[keep], normals[keep], planar[keep])
+    if not points.shape[0]:
+        return reference_from_oriented(points, normals, planar)
+    return reference_from_oriented(*_thin(np.ascontiguousarray(points, dtype=float),
+                                          np.ascontiguousarray(normals, dtype=float),
+                                          np.ascontiguousarray(planar, dtype=np.bool_), float(voxel_m)))
