@@ -254,18 +254,32 @@ class PoseGraph:
         self.batch_optimisations += 1
         self.optimise_s += time.perf_counter() - t0
 
-    def loop_chi2(self) -> dict[tuple[int, int], float]:
-        """{(i, j): squared Mahalanobis residual at the current estimate} of every loop closure."""
+    def loop_chi2(self, pairs: set[tuple[int, int]] | None = None) -> dict[tuple[int, int], float]:
+        """{(i, j): squared Mahalanobis residual at the current estimate} of every loop closure, or of the
+        loops between the keyframe ``pairs`` given (their poses read alone)."""
         if self._loop_arrays is None:
             loops = [rec for rec in self._records if rec.kind == "loop"]
             self._loop_arrays = (np.array([r.i for r in loops], dtype=np.int64), np.array([r.j for r in loops], dtype=np.int64),
                                  np.array([r.measurement for r in loops]).reshape(-1, 3),
                                  np.array([r.information for r in loops]).reshape(-1, 3, 3))
         i, j, z, info = self._loop_arrays
+        if pairs is not None:
+            rows = np.array([(a, b) in pairs for a, b in zip(i.tolist(), j.tolist())], dtype=bool)
+            i, j, z, info = i[rows], j[rows], z[rows], info[rows]
         if not i.size:
             return {}
-        chi2 = between_chi2(i, j, z, info, self.poses())
+        if pairs is None:
+            poses = self.poses()
+        else:
+            keys = np.unique(np.concatenate([i, j]))
+            poses = np.zeros((self._n, 3))
+            poses[keys] = [self.pose(int(k)) for k in keys]
+        chi2 = between_chi2(i, j, z, info, poses)
         return {(a, b): c for a, b, c in zip(i.tolist(), j.tolist(), chi2.tolist())}
+
+    def loop_count(self) -> int:
+        """Loop closures in the graph."""
+        return sum(rec.kind == "loop" for rec in self._records)
 
     def retracted_loops(self) -> list[tuple[int, int]]:
         """(i, j) of the loop closures out of the graph (``retract_outlier_loops``)."""

@@ -45,7 +45,8 @@ class LoopSearch:
         self._poses: np.ndarray | None = None
         self._poses_read_at = 0
         self._examined_conflicts: set[tuple[int, int]] = set()   # loops in conflict that GNC kept
-        self._last_retraction = 0          # keyframe count at the last look (the first waits retract_every too)
+        self._last_look = 0                # keyframe count at the last look for conflicts (the first waits too)
+        self._unchecked: set[tuple[int, int]] = set()   # loops landed since that look
         self._big = False                  # the loops added move the estimate far: land them by a batch
         self.seconds = {"loop_search": 0.0, "optimisation": 0.0}
 
@@ -109,6 +110,7 @@ class LoopSearch:
         for m in loops:
             info = inverse_psd(start_to_end_frame(m.measurement, m.covariance))
             self._graph.add_between(m.j, m.k, m.measurement, info, "loop", robust=True)
+            self._unchecked.add((m.j, m.k))
             err = m.measurement - m.guess
             self._big |= bool(np.hypot(err[0], err[1]) > self.cfg.batch_after_m
                               or abs(wrap_angle(err[2])) > self.cfg.batch_after_rad)
@@ -127,22 +129,31 @@ class LoopSearch:
         self.seconds["optimisation"] += time.perf_counter() - t0
 
     def retract_contradicted(self, paced: bool = True) -> None:
-        """A loop newly outside the gate at the optimum is a conflict: let GNC say which loops are wrong.
+        """A loop outside the gate at the optimum is a conflict: let GNC say which loops are wrong.
 
-        Paced to one look per ``loop_closure.retract_every`` keyframes while mapping (a conflict
-        waits for the next look, or for the session to settle)."""
+        Paced to one look per ``loop_closure.retract_every`` keyframes while mapping, at the loops
+        landed since the last look: a wrong loop shows as one of them the graph cannot satisfy,
+        whichever of the two is wrong, and by then iSAM2 has had the keyframes since to converge.
+        When the session settles, every loop is looked at."""
         cfg = self.cfg
         n = len(self._track)
-        if not cfg.retract_outliers or (paced and n - self._last_retraction < cfg.retract_every):
+        if not cfg.retract_outliers or not self._graph.loop_count():
             return
-        conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > cfg.gate_chi2}
+        if paced:
+            if n - self._last_look < cfg.retract_every or not self._unchecked:
+                return
+            chi2 = self._graph.loop_chi2(self._unchecked)
+        else:
+            chi2 = self._graph.loop_chi2()
+        self._last_look = n
+        self._unchecked = set()
+        conflicts = {ij for ij, c in chi2.items() if c > cfg.gate_chi2}
         if conflicts <= self._examined_conflicts:
             return
-        self._last_retraction = n
         self._poses = None
         removed, reinstated = self._graph.retract_outlier_loops(cfg.gate_chi2)
         self.closer.retracted(removed, reinstated)
-        self._examined_conflicts = {ij for ij, chi2 in self._graph.loop_chi2().items() if chi2 > cfg.gate_chi2}
+        self._examined_conflicts = {ij for ij, c in self._graph.loop_chi2().items() if c > cfg.gate_chi2}
 
     def _search_poses(self, k: int, estimate: np.ndarray) -> np.ndarray:
         """(k + 1, 3) keyframe estimates for proposing and preparing a search at keyframe k, whose own
