@@ -44,14 +44,28 @@ def replay(log_path: str | Path, url: str, session: str | None = None,
            api_key: str | None = None, flush_timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S,
            resume_session_id: str | None = None,
            odometry_source: OdometrySource | str = OdometrySource.poses,
-           warn: Callable[[str], None] = lambda msg: None) -> ReplayResult:
-    """Replay a CARMEN log into a new session at ``url``; write TUM / PNG when paths are given.
+           warn: Callable[[str], None] = lambda msg: None, ros: dict[str, Any] | None = None) -> ReplayResult:
+    """Replay a CARMEN log or a ROS bag into a new session at ``url``; write TUM / PNG when paths are given.
 
     ``resume_session_id`` re-sends the log into an existing session instead (same ``session``
     name as the first run): batches the server already holds are acknowledged, not applied again.
     ``odometry_source="wheels"`` sends encoder ticks and IMU yaw rates synthesised from the
     log's poses, with the config's wheel geometry (see :mod:`clients.wheel_synth`).
+    A ROS 1 bag, ROS 2 bag or MCAP file (:func:`clients.rosbag.is_ros_bag`) is read with
+    :func:`clients.rosbag.read_ros_bag`, ``ros`` its options (topics, frames).
     """
+    from clients.rosbag import is_ros_bag
+
+    if is_ros_bag(log_path):
+        from clients.ros_replay import replay_drive
+        from clients.rosbag import read_ros_bag
+
+        drive = read_ros_bag(log_path, **(ros or {}))
+        with CairnClient(url, api_key=api_key) as client:
+            return replay_drive(client, drive, session or default_session_name(log_path), config=config,
+                                odometry_source=odometry_source, warn=warn, batch_size=batch_size,
+                                progress=not quiet, tum_path=tum_path, map_path=map_path,
+                                flush_timeout_s=flush_timeout_s, session_id=resume_session_id)
     carmen = read_log(log_path, warn, max_range_m=max_range_m)
     with CairnClient(url, api_key=api_key) as client:
         return replay_log(client, carmen, session or default_session_name(log_path), config=config,
@@ -148,7 +162,7 @@ def format_consistency(scans_path: str | Path, rows: Sequence[dict[str, Any]]) -
 def default_session_name(log_path: str | Path) -> str:
     """``intel-corrected`` for ``.../intel-corrected.log.gz``."""
     name = Path(log_path).name
-    for suffix in (".gz", ".log", ".clf", ".txt"):
+    for suffix in (".gz", ".log", ".clf", ".txt", ".bag", ".mcap", ".db3"):
         name = name.removesuffix(suffix)
     return name or "replay"
 
@@ -187,7 +201,10 @@ def _replay_command(args: argparse.Namespace) -> int:
                     max_range_m=args.max_range, batch_size=args.batch_size,
                     config=parse_config(args.config), quiet=args.quiet, api_key=args.api_key,
                     flush_timeout_s=args.flush_timeout, resume_session_id=args.resume,
-                    odometry_source=args.odometry_source, warn=warn)
+                    odometry_source=args.odometry_source, warn=warn,
+                    ros={"scan_topic": args.scan_topic, "odom_topic": args.odom_topic, "imu_topic": args.imu_topic,
+                         "base_frame": args.base_frame, "odom_frame": args.odom_frame,
+                         "odom_covariance": args.odom_covariance})
     print(result.summary())
     return 0
 
@@ -435,8 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default=None, help="debug | info | warning | error (default info)")
     p.set_defaults(run=_serve_command)
 
-    p = commands.add_parser("replay", help="replay a CARMEN log through a running service")
-    p.add_argument("log", help="CARMEN log, plain or .gz (FLASER lines)")
+    p = commands.add_parser("replay", help="replay a CARMEN log or a ROS bag through a running service")
+    p.add_argument("log", help="CARMEN log, plain or .gz (FLASER lines); or a ROS 1 .bag, a ROS 2 bag directory "
+                               "(sqlite3 or mcap storage) or an .mcap file")
     p.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--session", default=None, help="session name (default: the log's file name)")
     p.add_argument("--tum", default=None, metavar="OUT.tum", help="write the trajectory here (TUM)")
@@ -454,6 +472,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="poses: the log's odometry poses; wheels: encoder ticks (40 Hz) and IMU yaw rates "
                         "(100 Hz) synthesised from them with the config's wheel geometry (default poses)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    ros = p.add_argument_group("ROS bags", "topics are found by type unless named")
+    ros.add_argument("--scan-topic", default=None, metavar="TOPIC", help="sensor_msgs/LaserScan topic")
+    ros.add_argument("--odom-topic", default=None, metavar="TOPIC",
+                     help="nav_msgs/Odometry topic (default: the only one; none: odom -> base from /tf)")
+    ros.add_argument("--imu-topic", default=None, metavar="TOPIC",
+                     help="sensor_msgs/Imu topic (sent with --odometry-source wheels)")
+    ros.add_argument("--base-frame", default=None, metavar="FRAME",
+                     help="the robot's base frame (default: the odometry's child frame)")
+    ros.add_argument("--odom-frame", default="odom", metavar="FRAME", help="the odometry frame in /tf (default odom)")
+    ros.add_argument("--odom-covariance", action="store_true",
+                     help="send the Odometry messages' pose covariance (default: the session's odometry noise "
+                          "model; many drivers publish a placeholder there)")
     p.set_defaults(run=_replay_command)
 
     p = commands.add_parser("evaluate", help="score TUM trajectories against a reference (APE, AAE, RPE, KS)",

@@ -1,13 +1,13 @@
-"""A one-line progress bar on a terminal; silent anywhere else."""
+"""A one-line progress bar on a terminal; silent anywhere else. And what a replay's bar says."""
 from __future__ import annotations
 
 import sys
 import time
-from typing import IO
+from typing import IO, Any, Mapping
 
 
 class ProgressBar:
-    """``[#####.....] 120/910 scans  38.1/s``, redrawn in place on a TTY stream.
+    """``[#####.....] 120/910 scans  38.1/s  detail``, redrawn in place on a TTY stream.
 
     Draws nothing when ``quiet`` or when the stream is not a terminal (CI logs,
     pipes), so captured output stays clean.
@@ -21,15 +21,20 @@ class ProgressBar:
         self.done = 0
         self._t0 = time.monotonic()
 
-    def update(self, done: int) -> None:
+    @property
+    def elapsed_s(self) -> float:
+        return time.monotonic() - self._t0
+
+    def update(self, done: int, detail: str = "") -> None:
         self.done = done
         if not self.enabled:
             return
-        frac = done / self.total if self.total else 1.0
+        frac = min(done / self.total, 1.0) if self.total else 1.0
         filled = int(round(frac * self.width))
-        rate = done / max(time.monotonic() - self._t0, 1e-9)
+        rate = done / max(self.elapsed_s, 1e-9)
         bar = "#" * filled + "." * (self.width - filled)
-        self.stream.write(f"\r[{bar}] {done}/{self.total} {self.label} {rate:6.1f}/s")
+        tail = f"  {detail}" if detail else ""
+        self.stream.write(f"\r[{bar}] {done}/{self.total} {self.label} {rate:6.1f}/s{tail}\033[K")
         self.stream.flush()
 
     def close(self, message: str = "") -> None:
@@ -42,3 +47,13 @@ class ProgressBar:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def processing_detail(status: Mapping[str, Any], posted: int | None = None) -> str:
+    """``posted 400 · 120 keyframes · 3 loops closed, 1 rejected`` from a session's status."""
+    loops = (status.get("pipeline") or {}).get("loop_closures") or {}
+    accepted, rejected = int(loops.get("accepted", 0)), int(loops.get("rejected", 0))
+    parts = [] if posted is None else [f"posted {posted}"]
+    parts.append(f"{int(status.get('keyframes', 0))} keyframes")
+    parts.append(f"{accepted} loop{'s' if accepted != 1 else ''} closed, {rejected} rejected")
+    return " · ".join(parts)
