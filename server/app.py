@@ -16,7 +16,8 @@ from server.manager import SessionManager
 from server.metrics import Metrics
 from server.products import MapProducts
 from server.request_context import RequestContext
-from server.routes import batches, health, lines, localize, map_store, maps, metrics, sessions, spots, trajectory
+from server.routes import batches, events, health, lines, localize, map_store, maps, metrics, sessions, spots, trajectory
+from server.routes import viewer
 from server.routes import problem_responses
 from server.settings import Settings, get_settings
 from server.store import SqliteStore, StoreError
@@ -90,6 +91,7 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
         summary="Factor-graph 2D laser SLAM over HTTP: post odometry and scans, get trajectories and maps.",
         description=_description(settings),
         lifespan=lifespan,
+        docs_url=None, redoc_url=None,   # served from local files by server.routes.viewer
     )
     app.state.settings = settings
     app.state.products = MapProducts()
@@ -102,9 +104,10 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     app.add_middleware(RequestContext, metrics=app.state.metrics)
     guarded = {"dependencies": auth.route_dependencies(settings.auth_enabled),
                "responses": problem_responses(400, *((401,) if settings.auth_enabled else ()), 422)}
-    for module in (sessions, batches, trajectory, maps, lines, spots, map_store, localize, health):
+    for module in (sessions, batches, trajectory, maps, lines, spots, events, map_store, localize, health):
         app.include_router(module.router, **({} if module is health else guarded))
     app.include_router(metrics.router)
+    viewer.install(app)
     document_bodies(app, *batches.OPENAPI_BODIES, *sessions.OPENAPI_BODIES, *map_store.OPENAPI_BODIES,
                     *localize.OPENAPI_BODIES)
     return app

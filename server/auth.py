@@ -22,10 +22,15 @@ from fastapi.security import HTTPBearer
 
 from server.errors import Unauthorized, UnknownSession
 from server.problems import problem_response
+from server.routes import viewer
 from server.settings import hash_api_key
 
-# Paths anyone may ask: liveness, metrics (totals only) and the API description
-OPEN_PATHS = frozenset({"/healthz", "/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+# Paths anyone may ask: liveness, metrics (totals only), the API description, the viewer's page and assets
+OPEN_PATHS = frozenset({"/healthz", "/metrics", "/openapi.json"}) | viewer.OPEN_PATHS
+
+
+def is_open(path: str) -> bool:
+    return path in OPEN_PATHS or path.startswith(viewer.OPEN_PREFIXES)
 
 
 def match_key(key_hashes: Iterable[str], presented: str) -> str | None:
@@ -62,7 +67,7 @@ class ApiKeyAuth:
             return
         state = scope.setdefault("state", {})
         state["owner"] = None
-        if self.key_hashes and scope["path"] not in OPEN_PATHS:
+        if self.key_hashes and not is_open(scope["path"]):
             token = bearer_token(scope["headers"])
             owner = match_key(self.key_hashes, token) if token is not None else None
             if owner is None:

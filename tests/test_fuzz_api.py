@@ -40,9 +40,14 @@ def _breakable(op: dict) -> bool:
     return "requestBody" in op or any(p["in"] != "path" for p in op.get("parameters", []))
 
 
+def _streams(op: dict) -> bool:
+    """An event stream never ends, so no reply to validate: tests/test_events.py covers it."""
+    return "text/event-stream" in op.get("responses", {}).get("200", {}).get("content", {})
+
+
 CASES = sorted((path, method.upper(), mode) for path, item in _SPEC.items() for method, op in item.items()
                for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE)
-               if mode is GenerationMode.POSITIVE or _breakable(op))
+               if (mode is GenerationMode.POSITIVE or _breakable(op)) and not _streams(op))
 
 
 @pytest.fixture(scope="module")
