@@ -1,4 +1,4 @@
-"""The ``cairn`` command: ``cairn serve``, ``cairn replay``, ``cairn evaluate``, ``cairn bench slam|pso|...``.
+"""The ``cairn`` command: ``cairn serve``, ``cairn replay``, ``cairn export``, ``cairn evaluate``, ``cairn bench ...``.
 
 Each subcommand is a pure function (``serve``, ``replay``, ``evaluate``,
 :func:`clients.bench_slam.bench_slam`, :func:`clients.bench_pso.bench_pso`) plus a thin
@@ -206,6 +206,16 @@ def _replay_command(args: argparse.Namespace) -> int:
                          "base_frame": args.base_frame, "odom_frame": args.odom_frame,
                          "odom_covariance": args.odom_covariance})
     print(result.summary())
+    return 0
+
+
+def _export_command(args: argparse.Namespace) -> int:
+    from clients.export import Product, export_session
+
+    paths = {p: getattr(args, p.value) for p in Product if getattr(args, p.value) is not None}
+    with CairnClient(args.url, api_key=args.api_key) as client:
+        for item in export_session(client, args.session, paths, resolution_m=args.resolution):
+            print(f"{item.product.value}: {item.path} ({item.size_bytes} bytes)")
     return 0
 
 
@@ -485,6 +495,23 @@ def build_parser() -> argparse.ArgumentParser:
                      help="send the Odometry messages' pose covariance (default: the session's odometry noise "
                           "model; many drivers publish a placeholder there)")
     p.set_defaults(run=_replay_command)
+
+    p = commands.add_parser("export", help="write a session's trajectory, pose graph, maps or line landmarks",
+                            description="Write the products of a session (its id, or its name) on a running "
+                                        "service: TUM trajectory, g2o pose graph (stamps, edge kinds and robust "
+                                        "kernels in '# CAIRN_*' comment lines), ROS map_server PGM (+ YAML beside "
+                                        "it), PNG map, line landmarks as GeoJSON.")
+    p.add_argument("session", metavar="SESSION", help="session id or name")
+    p.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
+    p.add_argument("--api-key", default=None, help="API key, if the service requires one")
+    p.add_argument("--tum", default=None, metavar="OUT.tum", help="the optimised trajectory, TUM")
+    p.add_argument("--g2o", default=None, metavar="OUT.g2o", help="the keyframe pose graph, g2o")
+    p.add_argument("--pgm", default=None, metavar="OUT.pgm", help="the occupancy map for map_server (and OUT.yaml)")
+    p.add_argument("--png", default=None, metavar="OUT.png", help="the occupancy map, PNG")
+    p.add_argument("--geojson", default=None, metavar="OUT.geojson", help="the line landmarks, GeoJSON")
+    p.add_argument("--resolution", type=float, default=None, metavar="M",
+                   help="map cell size, m (default: the session's map.resolution_m)")
+    p.set_defaults(run=_export_command)
 
     p = commands.add_parser("evaluate", help="score TUM trajectories against a reference (APE, AAE, RPE, KS)",
                             description="Pair poses by stamp (nearest within 5 ms), align each estimate to the "

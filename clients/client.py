@@ -182,7 +182,12 @@ class CairnClient:
         return self._request("GET", f"/v1/sessions/{session_id}/spots").json()
 
     def graph_g2o(self, session_id: str) -> str:
+        """The keyframe pose graph as g2o text (stamps, edge kinds and kernels in ``# CAIRN_*`` comments)."""
         return self._request("GET", f"/v1/sessions/{session_id}/graph.g2o").text
+
+    def lines_geojson(self, session_id: str) -> bytes:
+        """The line landmarks as a GeoJSON FeatureCollection (UTF-8), map frame, m."""
+        return self._request("GET", f"/v1/sessions/{session_id}/lines").content
 
     # -- transport -------------------------------------------------------------
     def _request(self, method: str, path: str, idempotent: bool = True,

@@ -1,7 +1,6 @@
 """/v1/sessions/{id}/map.png|pgm|yaml and graph.g2o, rendered from the last published snapshot."""
 from __future__ import annotations
 
-import io
 from typing import Annotated
 
 import anyio
@@ -64,10 +63,13 @@ async def get_map_yaml(request: Request, session_id: str, manager: ManagerDep, p
 @router.get("/graph.g2o", response_class=PlainTextResponse, responses={
     **problem_responses(404), 200: {"content": {"text/plain": {}}}})
 def get_graph_g2o(session_id: str, manager: ManagerDep) -> PlainTextResponse:
-    """The keyframe pose graph: VERTEX_SE2 and EDGE_SE2 with information matrices."""
-    from graph.exports import write_g2o
+    """The keyframe pose graph: VERTEX_SE2 and EDGE_SE2 with information matrices; comment lines give each
+    keyframe's stamp (`# CAIRN_STAMP`), each edge's kind and robust kernel (`# CAIRN_EDGE`, `# CAIRN_KERNEL`)."""
+    from server.graph_file import annotated_g2o
 
-    snap = manager.worker(session_id).published.snapshot
-    out = io.StringIO()
-    write_g2o(out, snap.keyframe_poses, snap.edges)
-    return PlainTextResponse(out.getvalue())
+    published = manager.worker(session_id).published
+    cfg = SessionConfig.model_validate(manager.get(session_id).config)
+    status = published.pipeline_status
+    return PlainTextResponse(annotated_g2o(published.snapshot, cfg.loop_closure.cauchy_scale,
+                                           line_factors=int((status.get("lines") or {}).get("factors", 0)),
+                                           spot_factors=int((status.get("spots") or {}).get("factors", 0))))
