@@ -299,6 +299,20 @@ def _bench_corridors_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_worlds_command(args: argparse.Namespace) -> int:
+    # Imported here: the bench code loads only for this command
+    import tempfile
+
+    from clients.bench_worlds import bench_worlds
+
+    out = args.out or tempfile.mkdtemp(prefix="cairn-bench-worlds-")
+    report = bench_worlds(worlds=args.worlds, levels=args.levels, seeds=args.seeds, config=parse_config(args.config),
+                          out_dir=out, jobs=args.jobs, max_scans=args.max_scans, maps=args.maps,
+                          emit=lambda line: print(line, flush=True))
+    print(json.dumps(report))
+    return 0
+
+
 def _bench_load_command(args: argparse.Namespace) -> int:
     # Imported here: the bench code loads only for this command
     from clients.loadgen import bench_load
@@ -416,6 +430,31 @@ def _add_bench_commands(commands) -> None:
     p.add_argument("--config", default=None, metavar="JSON_OR_PATH",
                    help="session config, JSON or file (default: the defaults)")
     p.set_defaults(run=_bench_corridors_command)
+    p = benches.add_parser(
+        "worlds", help="exact-truth worlds (office, hall, corridor, campus, warehouse, home): accuracy, wall error, NEES",
+        description="Simulated drives through six worlds whose geometry is the truth (clients/worlds.py), each with "
+                    "its own laser, odometry drifting as noisy_odometry.py's levels, a drive that revisits and one "
+                    "that does not; every world x drive x level x seed replayed in-process and scored against the "
+                    "truth. Prints a row per run (ATE, rpe1, final error, wall error and its floor, loops, the "
+                    "odometry's ATE), a summary per cell with issue 25's targets, the NEES of each edge kind, "
+                    "and last one JSON object with everything.")
+    p.add_argument("--worlds", type=_name_list, default=None, metavar="W,W",
+                   help="worlds, or world/drive (default: every world, every drive)")
+    p.add_argument("--levels", type=_name_list, default=["medium", "high"], metavar="L,L",
+                   help="odometry noise levels: low, medium, high (default medium,high)")
+    p.add_argument("--seeds", type=_int_list, default=[1, 2, 3, 4, 5], metavar="S,S", help="(default 1,2,3,4,5)")
+    p.add_argument("--config", default=None, metavar="JSON_OR_PATH",
+                   help="session config, JSON or file (default: the defaults; the world's laser mounting unless "
+                        "it gives base2laser)")
+    p.add_argument("--jobs", type=_positive_int, default=1, metavar="N",
+                   help="runs in parallel processes (default 1); timings are only meaningful with 1")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="truth and estimate TUM files and map PNGs (default: a new temporary folder)")
+    p.add_argument("--max-scans", type=_positive_int, default=None, metavar="N",
+                   help="drive only the first N scans of each drive (quick looks)")
+    p.add_argument("--maps", choices=("first", "all", "none"), default="first",
+                   help="map PNGs of each cell's first seed, of every run, or none (default first)")
+    p.set_defaults(run=_bench_worlds_command)
     p = benches.add_parser(
         "spots", help="seed 001 ch. 5: the seed's EKF and UKF vs Cairn's factor graph on camera-spot measurements",
         description="Monte-Carlo runs of the seed's 5 m x 5 m room simulation (Table 1, its Q and R, true and "
