@@ -109,3 +109,22 @@ def test_wheels_from_a_bag_send_its_imu(server, tmp_path, capsys):
     error = np.hypot(*(between(poses[0], poses)[:, :2] - true[:, :2]).T)
     drift = np.hypot(*(odom[:, :2] - true[:, :2]).T)
     assert error.max() < 0.3 and error.max() < drift.max(), (error.max(), drift.max())
+
+
+class Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_follows_the_processing(server, tmp_path):
+    from clients.ros_replay import replay_drive
+    from clients.rosbag import read_ros_bag
+
+    drive = read_ros_bag(write_bag(tmp_path / "drive.mcap", RUN, "plain-mcap"))
+    tty = Terminal()
+    with CairnClient(server.url) as client:
+        result = replay_drive(client, drive, "progress", batch_size=10, progress_stream=tty)
+    frames = tty.getvalue().split("\r")
+    assert any("scans processed" in f and "keyframes" in f and "loops closed" in f and "posted" in f for f in frames)
+    keyframes = result.status["keyframes"]
+    assert frames[-1].startswith("\033[K" + f"processed {SCANS} scans in ") and f"{keyframes} keyframes" in frames[-1]
