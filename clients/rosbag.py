@@ -216,7 +216,7 @@ def _read(reader, path: Path, scan_topic, odom_topic, imu_topic, base_frame, odo
             raise RosbagError(f"{path}: {odom_topic} holds no messages")
         child = odom_msgs[0][1].child_frame_id.lstrip("/") or "base_link"
         base_frame = base_frame or child
-        child2base = _static_or_fail(static, dynamic, child, base_frame, path, "the odometry's child frame")
+        child2base = _static_or_fail(static, dynamic, odom_frame, child, base_frame, path, "the odometry's child frame")
         odometry = [_planar(odometry_to_wire(m, odom_covariance, odom_topic, stamp=t), child2base)
                     for t, m in odom_msgs]
         source = odom_topic
@@ -246,6 +246,7 @@ def _read(reader, path: Path, scan_topic, odom_topic, imu_topic, base_frame, odo
     odometry = _increasing(odometry, source, notes)
     wire_scans = _increasing(wire_scans, scan_topic, notes)
     wire_scans = _within(wire_scans, odometry, scan_topic, notes)
+    log.debug("%s: %d scans, %d odometry, %d imu; notes: %s", path, len(wire_scans), len(odometry), len(imu), notes)
     return RosDrive(path=str(path), scans=wire_scans, odometry=odometry, imu=imu, mounting=mounting,
                     scan_topic=scan_topic, odometry_source=source, imu_topic=imu_topic if imu else None,
                     base_frame=base_frame, laser_frame=laser_frame, notes=tuple(notes))
@@ -278,10 +279,10 @@ def _with_fixed_dynamic(static: StaticTransforms, dynamic, odom_frame: str) -> S
     return merged
 
 
-def _static_or_fail(static, dynamic, source: str, target: str, path: Path, what: str) -> np.ndarray:
+def _static_or_fail(static, dynamic, odom_frame: str, source: str, target: str, path: Path, what: str) -> np.ndarray:
     if source == target:
         return np.eye(4)
-    m = _with_fixed_dynamic(static, dynamic, DEFAULT_ODOM_FRAME).lookup(source, target)
+    m = _with_fixed_dynamic(static, dynamic, odom_frame).lookup(source, target)
     if m is None:
         raise RosbagError(f"{path}: no static transform from {what} {source!r} to the base frame {target!r}")
     return m
@@ -302,7 +303,7 @@ def _odometry_from_tf(dynamic, static, odom_frame: str, base_frame: str | None, 
         raise RosbagError(f"{path}: several frames hang from {odom_frame} in /tf ({', '.join(children)}): "
                           "choose the base with --base-frame")
     base_frame = base_frame or child
-    child2base = _static_or_fail(static, dynamic, child, base_frame, path, f"the child of {odom_frame}")
+    child2base = _static_or_fail(static, dynamic, odom_frame, child, base_frame, path, f"the child of {odom_frame}")
     odometry = [_planar(transform_to_odometry(t, tf), child2base) for t, tf in dynamic[(odom_frame, child)]]
     odometry.sort(key=lambda e: e["stamp"])
     return odometry, base_frame, f"tf {odom_frame} -> {child}"

@@ -4,8 +4,8 @@ Every script, style sheet and icon is served by Cairn itself: the viewer's from
 ``server/static`` (plain files, no build step), Swagger UI's and ReDoc's from the
 ``fastapi-offline`` package's copies (Swagger UI 5, which reads the OpenAPI 3.1 FastAPI
 writes), under a Content-Security-Policy that lets them load nothing from elsewhere
-(ReDoc's bundle asks for its logo from a CDN: refused). Nothing here needs an API key: the pages hold no data; the viewer asks for the
-key and sends it with its own requests.
+(ReDoc's bundle asks for its logo from a CDN: refused). Nothing here needs an API key:
+the pages hold no data; the viewer asks for the key and sends it with its own requests.
 """
 from __future__ import annotations
 
