@@ -155,21 +155,31 @@ class LineMap:
 
     def _update(self, lm: LineLandmark, seg: LineSegment, meas_cov: np.ndarray) -> None:
         """Fuse the segment's (ρ, α) into the landmark (information form) and extend its extent."""
-        innovation = line_difference(seg, lm.as_segment())
-        info = np.linalg.inv(lm.covariance) + np.linalg.inv(meas_cov)
-        cov = np.linalg.inv(info)
-        delta = cov @ np.linalg.solve(meas_cov, innovation)
-        raw_rho = lm.rho + float(delta[0])
-        rho, alpha = normalise_line(raw_rho, lm.alpha + float(delta[1]))
+        d_rho, d_alpha = _line_difference(seg, lm.as_segment())
+        # 2 x 2 information fusion in closed form: cov = (L⁻¹ + M⁻¹)⁻¹, delta = cov M⁻¹ innovation
+        la, lb, ld = _inverse_2x2(lm.covariance)
+        ma, mb, md = _inverse_2x2(meas_cov)
+        ca, cb, cd = _inverse_2x2(np.array([[la + ma, lb + mb], [lb + mb, ld + md]]))
+        g0, g1 = ma * d_rho + mb * d_alpha, mb * d_rho + md * d_alpha
+        raw_rho = lm.rho + ca * g0 + cb * g1
+        rho, alpha = normalise_line(raw_rho, lm.alpha + cb * g0 + cd * g1)
+        cov = np.array([[ca, cb], [cb, cd]])
         if raw_rho < 0.0:   # ρ changed sign: so do the covariance's cross terms
-            cov = np.diag([-1.0, 1.0]) @ cov @ np.diag([-1.0, 1.0])
-        lm.rho, lm.alpha, lm.covariance = rho, alpha, 0.5 * (cov + cov.T)
+            cov[0, 1] = cov[1, 0] = -cb
+        lm.rho, lm.alpha, lm.covariance = rho, alpha, cov
         # Extent: the union of old and new endpoints along the (updated) line
-        n = np.array([math.cos(alpha), math.sin(alpha)])
-        t = np.array([-n[1], n[0]])
-        s = np.concatenate([lm.endpoints @ t, seg.endpoints @ t])
-        lm.endpoints = rho * n + np.array([s.min(), s.max()])[:, None] * t
+        c, sn = math.cos(alpha), math.sin(alpha)
+        along = [-sn * x + c * y for x, y in lm.endpoints.tolist() + seg.endpoints.tolist()]
+        lo, hi = min(along), max(along)
+        lm.endpoints = np.array([[rho * c - lo * sn, rho * sn + lo * c], [rho * c - hi * sn, rho * sn + hi * c]])
         lm.n_observations += 1
+
+
+def _inverse_2x2(m) -> tuple[float, float, float]:
+    """(a, b, d) of the inverse [[a, b], [b, d]] of a symmetric 2 x 2 matrix."""
+    a, b, d = float(m[0, 0]), 0.5 * float(m[0, 1] + m[1, 0]), float(m[1, 1])
+    det = a * d - b * b
+    return d / det, -b / det, a / det
 
 
 def line_difference(seg: LineSegment, ref: LineSegment) -> np.ndarray:

@@ -47,7 +47,9 @@ def scan_segments(points_laser: np.ndarray, angle_increment: float, min_length_m
     than ``min_length_m`` dropped."""
     pts = np.asarray(points_laser, float).reshape(-1, 2)
     ranges = np.hypot(pts[:, 0], pts[:, 1])
-    return [seg for seg in extract_segments(pts, ranges, angle_increment, params) if seg.length_m >= min_length_m]
+    if min_length_m > params.min_length_m:
+        params = replace(params, min_length_m=min_length_m)
+    return extract_segments(pts, ranges, angle_increment, params)
 
 
 def associate_segments(line_map: LineMap, segments: list[LineSegment], laser2map) -> dict[int, int]:
