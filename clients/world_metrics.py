@@ -29,6 +29,7 @@ from frontends.pose2d import between, compose, invert, transform_points
 
 FREE_SIGMA = 10.0        # an information eigen-direction with a larger sigma (m or rad) is left free
 OUTLIER_QUANTILE = 0.99  # an edge beyond this chi-square quantile of its dimension is an outlier
+SAMPLES_PER_SEGMENT = 5  # points along a sighting's segment that vote for its true wall
 
 
 # -- wall error ------------------------------------------------------------------------
@@ -153,17 +154,20 @@ def line_rows(sightings, keyframe_points, true_keyframe_poses, base2laser, geome
     """One row per line sighting: NEES of its measured line against the true wall, dimension 2.
 
     The sighting's segment is found again among the keyframe's extracted segments (the pipeline's
-    own extraction, deterministic); its true wall is the plan segment nearest to most of five
-    points along it, placed by the true laser pose. Sightings whose segment lies on no plan
-    segment (a circle, or not found) have no row.
+    own extraction, deterministic); its true wall is the plan segment nearest to most of
+    ``SAMPLES_PER_SEGMENT`` points along it, placed by the true laser pose. A sighting whose
+    segment is not found again has no row.
     """
     from graph.line_factors import line_error
     from graph.line_map import scan_segments
 
+    if not sightings:
+        return []
     walls = Geometry(geometry.segments, geometry.glass, np.zeros((0, 3)))
     base2laser = np.asarray(base2laser, float)
     segments_of: dict[int, list] = {}
-    rows = []
+    found, samples = [], []
+    t = np.linspace(0.0, 1.0, SAMPLES_PER_SEGMENT)[:, None]
     for s in sightings:
         if s.node not in segments_of:
             segments_of[s.node] = scan_segments(keyframe_points[s.node], angle_increment_rad, min_length_m)
@@ -171,12 +175,16 @@ def line_rows(sightings, keyframe_points, true_keyframe_poses, base2laser, geome
                     if abs(g.rho - s.measured[0]) < 1e-9 and abs(g.alpha - s.measured[1]) < 1e-9), None)
         if seg is None:
             continue
-        pose = true_keyframe_poses[s.node]
-        t = np.linspace(0.0, 1.0, 5)[:, None]
         along = seg.endpoints[0] + t * (seg.endpoints[1] - seg.endpoints[0])
-        _, index = nearest_primitive(walls, transform_points(compose(pose, base2laser), along))
-        wall = int(np.bincount(index).argmax())
-        e = line_error(pose, base2laser, true_wall_line(walls.segments[wall]), s.measured)
+        found.append(s)
+        samples.append(transform_points(compose(true_keyframe_poses[s.node], base2laser), along))
+    if not found:
+        return []
+    _, index = nearest_primitive(walls, np.concatenate(samples))
+    rows = []
+    for s, idx in zip(found, index.reshape(len(found), SAMPLES_PER_SEGMENT)):
+        wall = int(np.bincount(idx).argmax())
+        e = line_error(true_keyframe_poses[s.node], base2laser, true_wall_line(walls.segments[wall]), s.measured)
         cov = s.covariance + np.diag(np.square(s.floor_sigmas))
         rows.append({"kind": "line", "nees": float(e @ np.linalg.solve(cov, e)), "dof": 2})
     return rows

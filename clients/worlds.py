@@ -80,7 +80,7 @@ INDOOR_50M = LaserSpec("270deg-50m", n_beams=271, increment_rad=1 * DEG, max_ran
                        range_sigma_per_m=0.0004, dropout=0.005, far_dropout=0.4, mixed_pixel=0.3, stray=0.002)
 # A 360° outdoor scanner, 80 m (SICK LMS5xx class); grass and foliage give stray returns
 OUTDOOR_80M = LaserSpec("360deg-80m", n_beams=360, increment_rad=1 * DEG, max_range_m=80.0, range_sigma_m=0.02,
-                        range_sigma_per_m=0.0005, dropout=0.02, far_dropout=0.5, mixed_pixel=0.3, stray=0.01)
+                        range_sigma_per_m=0.0005, dropout=0.02, far_dropout=0.5, mixed_pixel=0.15, stray=0.01)
 # A low-cost 360° triangulation scanner of a home robot, 12 m (RPLIDAR class: noise ~ range)
 HOME_12M = LaserSpec("360deg-12m", n_beams=360, increment_rad=1 * DEG, max_range_m=12.0, range_sigma_m=0.008,
                      range_sigma_per_m=0.004, dropout=0.01, far_dropout=0.2, mixed_pixel=0.3, stray=0.003,
