@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.ndimage import maximum_filter
 
 # The likelihood is cut to 0 beyond this many sigmas (exp(-0.5 * 4.5**2) = 4e-5)
 TRUNCATION_SIGMAS = 4.5
@@ -82,8 +81,34 @@ class CorrelativeResult:
 
 
 def coarse_grid(grid: LikelihoodGrid, coarse_factor: int) -> np.ndarray:
-    """Max-pooled likelihood values (same lattice), an upper bound of any pose within the pooling."""
-    return maximum_filter(grid.values, size=coarse_factor, mode="constant")
+    """Max-pooled likelihood values (same lattice), an upper bound of any pose within the pooling:
+    each cell the largest value in the ``coarse_factor`` square centred on it (for an even size,
+    the extra row and column on the lower side, as scipy.ndimage.maximum_filter places them), 0
+    beyond the grid."""
+    out = np.empty_like(grid.values)
+    _max_pool(grid.values, int(coarse_factor), out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _max_pool(values, size, out):
+    """Separable running maximum over a size x size window, rows then columns; outside counts 0."""
+    h, w = values.shape
+    lo = size // 2                      # cells before the centre (scipy's origin 0)
+    hi = size - 1 - lo                  # cells after it
+    rows = np.empty_like(values)
+    for y in range(h):
+        for x in range(w):
+            m = 0.0
+            for k in range(max(x - lo, 0), min(x + hi, w - 1) + 1):
+                m = max(m, values[y, k])
+            rows[y, x] = m
+    for y in range(h):
+        for x in range(w):
+            m = 0.0
+            for k in range(max(y - lo, 0), min(y + hi, h - 1) + 1):
+                m = max(m, rows[k, x])
+            out[y, x] = m
 
 
 def search(source: np.ndarray, grid: LikelihoodGrid, guess, window_xy_m: float, window_theta_rad: float,

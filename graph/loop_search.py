@@ -4,20 +4,19 @@ graph.loops decides (candidates, verification by scan matching, gates); this roo
 decisions to the pose graph: robust loop factors, a batch re-optimisation when a loop moves the
 estimate far, and -- paced -- the retraction of loops the rest of the graph contradicts.
 
-A keyframe's verification runs in a thread of its own while the session goes on with the next
-keyframe's scans (its compiled kernels release the GIL), and lands at that next keyframe: its
-outcome is collected at a fixed point, so the map is the same whether it ran in the thread or in
-the session's (``background: false``).
+A keyframe's verification runs in the session's background thread (graph.background) while the
+session goes on with the next keyframe's scans, and lands at that next keyframe.
 """
 from __future__ import annotations
 
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 
 import numpy as np
 
 from frontends.odometry import start_to_end_frame
 from frontends.pose2d import wrap_angle
+from graph.background import BackgroundWorker
 from graph.backend import PoseGraph
 from graph.config import LoopClosure
 from graph.keyframes import KeyframeTrack
@@ -34,10 +33,9 @@ class LoopSearch:
     POSES_REFRESH_KEYFRAMES = 10
 
     def __init__(self, cfg: LoopClosure, icp, covariance_inflation: float, graph: PoseGraph, track: KeyframeTrack,
-                 background: bool = True):
+                 worker: BackgroundWorker):
         self.cfg = cfg
-        self._background = background
-        self._executor: ThreadPoolExecutor | None = None
+        self._worker = worker
         self._inflight: tuple | None = None   # (job, future outcome, poses and drift it was proposed from)
         self.closer = LoopCloser(cfg, icp, covariance_inflation)
         self._graph = graph
@@ -81,20 +79,8 @@ class LoopSearch:
             self._add(loops)
         return bool(loops)
 
-    def close(self) -> None:
-        """Stop the verification thread (a search in flight is dropped)."""
-        if self._executor is not None:
-            self._executor.shutdown(wait=True, cancel_futures=True)
-            self._executor = None
-
     def _submit(self, job) -> Future:
-        if not self._background:
-            done: Future = Future()
-            done.set_result(self.closer.verifier.run(job))
-            return done
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cairn-loops")
-        return self._executor.submit(self.closer.verifier.run, job)
+        return self._worker.submit(self.closer.verifier.run, job)
 
     def _collect(self) -> list:
         """The search in flight, booked and gated against the estimate it was proposed from."""

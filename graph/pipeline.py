@@ -18,6 +18,7 @@ from frontends.pose2d import between, compose
 from frontends.scan import LaserScan
 from frontends.spots import SpotMeasurement
 from frontends.submap import orient_scan
+from graph.background import BackgroundWorker
 from graph.backend import PoseGraph
 from graph.config import FusionMode, SessionConfig
 from graph.keyframes import Keyframe, KeyframeTrack
@@ -64,8 +65,9 @@ class SlamPipeline:
         self._graph = PoseGraph(cauchy_scale=c.loop_closure.cauchy_scale)
         self._sequential = SequentialMatching(c)
         matching = c.fusion is not FusionMode.odometry
+        self._worker = BackgroundWorker(c.background)
         self._loops = LoopSearch(c.loop_closure, self._sequential.icp, c.scan_matching.covariance_inflation,
-                                 self._graph, self._track, background=c.background)
+                                 self._graph, self._track, self._worker)
         self._search_loops = c.loop_closure.enabled and matching
         self._lines = LineLandmarks(c.lines, self._base2laser, self._graph) if c.lines.enabled and matching else None
         self._spots = SpotAssociator(c.spots)
@@ -215,8 +217,12 @@ class SlamPipeline:
             return
         t0 = time.perf_counter()
         keyframes = [k for k in range(c.refined, n) if k % cfg.every_keyframes == 0]
-        constraints = refinement_constraints(self._graph.poses(), self._track.scans, keyframes, self._sequential.icp,
-                                             cfg, self.config.scan_matching.covariance_inflation)
+        args = (self._graph.poses(), self._track.scans)
+        rest = (self._sequential.icp, cfg, self.config.scan_matching.covariance_inflation)
+        # every other keyframe's matches in the background thread, the rest here meanwhile
+        half = self._worker.submit(refinement_constraints, *args, keyframes[1::2], *rest)
+        constraints = refinement_constraints(*args, keyframes[0::2], *rest) + half.result()
+        constraints.sort(key=lambda r: r.k)
         c.refined = n
         for r in constraints:
             self._graph.add_between(r.j, r.k, r.measurement, inverse_psd(start_to_end_frame(r.measurement, r.covariance)),
@@ -229,8 +235,8 @@ class SlamPipeline:
         self._add_time("refinement", t0)
 
     def close(self) -> None:
-        """Stop the loop search's verification thread (the session ends)."""
-        self._loops.close()
+        """Stop the session's background thread (the session ends)."""
+        self._worker.close()
 
     def line_landmarks(self) -> dict[int, np.ndarray]:
         """{k: (ρ m, α rad)} optimised line landmarks, map frame (empty unless lines are enabled)."""

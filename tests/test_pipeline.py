@@ -154,6 +154,21 @@ def test_same_calls_give_identical_snapshots(run, ci_pipeline):
     assert_same_snapshot(ci_pipeline.snapshot(), again.snapshot())
 
 
+def test_the_background_thread_gives_the_same_map_as_the_session_thread(run, ci_pipeline):
+    """Loop verification and half of refinement in the session's background thread land at fixed
+    points: the same estimate, to the last digit, as with every job in the session thread."""
+    in_thread = SlamPipeline(SessionConfig(background=False))
+    feed_run(in_thread, run)
+    in_thread.settle()
+    background = SlamPipeline(SessionConfig(background=True))
+    feed_run(background, run)
+    background.settle()
+    assert background.status()["loop_closures"]["accepted"] > 0
+    assert background.status()["refinement"]["constraints"] > 0
+    assert_same_snapshot(background.snapshot(), in_thread.snapshot())
+    background.close()
+
+
 @pytest.mark.parametrize("odometry_lead", [3, -3], ids=["odometry_ahead", "odometry_behind"])
 def test_interleaving_that_respects_stamps_does_not_matter(run, ci_pipeline, odometry_lead):
     # odometry 3 messages ahead of the scans, or 3 behind (each scan waits for it)
