@@ -336,16 +336,28 @@ class PoseGraph:
         return retracted, reinstated
 
     def pose(self, i: int) -> np.ndarray:
-        """(3,) current estimate of keyframe i (read alone: no copy of the whole estimate)."""
-        p = self._values.atPose2(X(i)) if not self._stale else self._isam.calculateEstimatePose2(X(i))
+        """(3,) current estimate of keyframe i (read alone: no copy of the whole estimate); a keyframe
+        not yet handed to iSAM2 reads its initial estimate."""
+        key = X(i)
+        if self._new_values.exists(key):
+            p = self._new_values.atPose2(key)
+        else:
+            p = self._values.atPose2(key) if not self._stale else self._isam.calculateEstimatePose2(key)
         return np.array([p.x(), p.y(), p.theta()])
 
     def poses(self) -> np.ndarray:
-        """(n, 3) current estimate of every keyframe, in index order."""
+        """(n, 3) current estimate of every keyframe, in index order (factors pending go to iSAM2 first)."""
         if self._n == 0:
             return np.zeros((0, 3))
+        if self.pending:
+            self.update()
+        return self.optimised_poses()
+
+    def optimised_poses(self) -> np.ndarray:
+        """(m, 3) iSAM2's estimate of the keyframes it holds (those not yet handed to it left out)."""
+        if self._n == 0 or not self._isam.size():
+            return np.zeros((0, 3))
         if self._poses is None:
-            # Rows in key order, and line landmarks L(k) (Pose2 too) sort before the keyframes X(i)
             values = self._estimate
             arr = np.asarray(gtsam.utilities.extractPose2(values), float).reshape(-1, 3)
             keys = np.asarray(values.keys(), np.uint64)

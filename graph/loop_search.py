@@ -31,6 +31,10 @@ class LoopSearch:
     # in full this often, and in between only the newest keyframes are read (older estimates move
     # when a loop lands, and then the copy is read afresh)
     POSES_REFRESH_KEYFRAMES = 10
+    # A loop that moves the estimate by less than this waits for the next regular iSAM2 update (a few
+    # keyframes later, sharing its re-elimination): no later proposal or gate could tell the difference
+    DEFER_M = 0.05
+    DEFER_RAD = 0.01
 
     def __init__(self, cfg: LoopClosure, icp, covariance_inflation: float, graph: PoseGraph, track: KeyframeTrack,
                  worker: BackgroundWorker):
@@ -55,8 +59,9 @@ class LoopSearch:
     def keyframe(self, k: int, points_base: np.ndarray, estimate: np.ndarray) -> bool:
         """Keyframe k (its points (m, 2), base frame; its initial estimate (3,)) is in the graph, not yet
         optimised: the previous keyframe's search lands, and keyframe k's is proposed and handed to the
-        verification thread. True when loops were added: then ``land`` optimises, else the caller's
-        plain update does."""
+        verification thread. True when a loop added corrects the estimate by more than
+        ``DEFER_M`` / ``DEFER_RAD``: then ``land`` optimises at once; smaller corrections wait for the
+        caller's next regular update."""
         t0 = time.perf_counter()
         loops = self._collect()
         track = self._track
@@ -67,9 +72,9 @@ class LoopSearch:
             if job is not None:
                 self._inflight = (job, self._submit(job), poses, track.drift_var)
         self._poses = None if loops else poses[:k]      # a loop moves old keyframes: read them afresh
-        self._add(loops)
+        urgent = self._add(loops)
         self.seconds["loop_search"] += time.perf_counter() - t0
-        return bool(loops)
+        return urgent
 
     def flush(self) -> bool:
         """Land the search still in flight (the session settles); True when loops were added."""
@@ -91,15 +96,18 @@ class LoopSearch:
         found = self.closer.finish(job, future.result())
         return self.closer.gate(found, poses, drift) if found is not None else []
 
-    def _add(self, loops) -> None:
-        self._big = False
+    def _add(self, loops) -> bool:
+        """The loops' factors into the graph; whether one of them must land at once."""
+        self._big = urgent = False
         for m in loops:
             info = inverse_psd(start_to_end_frame(m.measurement, m.covariance))
             self._graph.add_between(m.j, m.k, m.measurement, info, "loop", robust=True)
             self._unchecked.add((m.j, m.k))
             err = m.measurement - m.guess
-            self._big |= bool(np.hypot(err[0], err[1]) > self.cfg.batch_after_m
-                              or abs(wrap_angle(err[2])) > self.cfg.batch_after_rad)
+            moved, turned = float(np.hypot(err[0], err[1])), abs(float(wrap_angle(err[2])))
+            self._big |= moved > self.cfg.batch_after_m or turned > self.cfg.batch_after_rad
+            urgent |= moved > self.DEFER_M or turned > self.DEFER_RAD
+        return urgent
 
     def land(self) -> None:
         """Optimise after the loops ``keyframe`` added: a batch when one moves the estimate far, else the
@@ -146,8 +154,8 @@ class LoopSearch:
         estimate is given (it is not optimised yet)."""
         cache = self._poses
         if cache is None or k - self._poses_read_at >= self.POSES_REFRESH_KEYFRAMES:
-            cache = self._graph.poses()[:k] if k else np.zeros((0, 3))
+            cache = self._graph.optimised_poses()[:k]
             self._poses_read_at = k
-        elif cache.shape[0] < k:
+        if cache.shape[0] < k:
             cache = np.vstack([cache, [self._graph.pose(i) for i in range(cache.shape[0], k)]])
         return np.vstack([cache, np.asarray(estimate, float)[None]])

@@ -74,6 +74,7 @@ class SlamPipeline:
         self._pending_spots: list[tuple[float, int, SpotMeasurement, float | None, float | None]] = []
         self._spot_records: list[SpotRecord] = []
         self._version = 0
+        self._since_update = 0          # keyframes added since the last iSAM2 update
         self.counters = _Counters()
 
     # ------------------------------------------------------------------ input
@@ -186,14 +187,26 @@ class SlamPipeline:
             self._lines.keyframe(node, estimate, points_laser, scan.angle_increment)
         if self._search_loops and self._loops.keyframe(node, oriented.points, estimate):
             self._loops.land()
+            self._since_update = 0
         else:
             self._update_graph()
         self._sequential.keyframe_added(track, inc)
 
+    # Keyframes without a loop are handed to iSAM2 this many at a time: their edges chain on from the
+    # last optimised one, so until then their estimates are its pose composed with the edges, and
+    # the re-elimination at the top of the tree is shared by the batch
+    UPDATE_EVERY_KEYFRAMES = 4
+
     def _update_graph(self) -> None:
+        self._since_update += 1
+        if self._since_update < self.UPDATE_EVERY_KEYFRAMES:
+            return
         t0 = time.perf_counter()
         self._graph.update()
+        self._since_update = 0
         self._add_time("optimisation", t0)
+        if self._search_loops:
+            self._loops.retract_contradicted()      # the loops that waited for this update
 
     def _add_time(self, what: str, t0: float) -> None:
         timings = self.counters.timings_s
