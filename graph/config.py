@@ -103,6 +103,14 @@ class Keyframes(_Strict):
     min_distance_m: float = Field(0.25, ge=0)
     min_rotation_rad: float = Field(0.25, ge=0)
     min_interval_s: float = Field(0.0, ge=0)
+    reuse: bool = Field(
+        True, description="in a place already mapped, with the estimate certain enough, scans hang off the old "
+                          "keyframes instead of making new ones, so the map grows with the building, not with the "
+                          "time driven (graph.revisit)")
+    reuse_distance_m: float = Field(0.5, gt=0, description="an old keyframe this near a would-be keyframe is reused")
+    reuse_rotation_rad: float = Field(0.5, gt=0, description="and turned by no more than this")
+    reuse_map_radius_m: float = Field(4.0, gt=0, description="keyframes this near an old keyframe make its local map")
+    reuse_map_keyframes: int = Field(12, ge=1, le=200, description="at most this many, the nearest")
 
 
 class LoopClosure(_Strict):

@@ -58,7 +58,8 @@ class Keyframe:
 class KeyframeTrack:
     """The keyframes in order, with the sequential chain and its drift, and every processed scan's anchor.
 
-    chain     (k, 3) keyframe poses composed from sequential edges only (the local map's frame)
+    chain     (k, 3) keyframe poses composed from sequential edges only (the local map's frame); a
+                     keyframe's edge comes from its parent, the previous keyframe but after a revisit
     path_m    (k,)   distance travelled to each keyframe, m
     drift_var (k, 2) accumulated chain variance to each keyframe (m², rad²)
     Each processed scan hangs from a keyframe (``scan_keyframe``) at a relative pose (``scan_rel``).
@@ -68,6 +69,8 @@ class KeyframeTrack:
         self.keyframes: list[Keyframe] = []
         self.scans: list[OrientedScan] = []
         self._chain = GrowingArray((3,))
+        self._parent = GrowingArray(dtype=np.int64)
+        self._segment = GrowingArray(dtype=np.int64)
         self._path = GrowingArray()
         self._drift = GrowingArray((2,))
         self._scan_stamps = GrowingArray()
@@ -85,6 +88,25 @@ class KeyframeTrack:
     @property
     def chain(self) -> np.ndarray:
         return self._chain.view
+
+    @property
+    def parent(self) -> np.ndarray:
+        """(k,) the keyframe each keyframe's sequential edge starts from (-1 for the first)."""
+        return self._parent.view
+
+    @property
+    def segment(self) -> np.ndarray:
+        """(k,) runs of keyframes each chained to the one before: a keyframe made off an old one
+        (graph.revisit) starts a new run."""
+        return self._segment.view
+
+    def ancestors(self, k: int, n: int) -> list[int]:
+        """Keyframe k and up to n - 1 keyframes its sequential edges come from, nearest first."""
+        out = [k]
+        parent = self._parent.view
+        while len(out) < n and parent[out[-1]] >= 0:
+            out.append(int(parent[out[-1]]))
+        return out
 
     @property
     def path_m(self) -> np.ndarray:
@@ -121,18 +143,28 @@ class KeyframeTrack:
         self._scan_keyframe.append(keyframe)
         self._scan_rel.append(rel)
 
-    def add_keyframe(self, keyframe: Keyframe, delta=None, delta_cov=None) -> None:
-        """A keyframe, ``delta`` (3,) with covariance (3, 3) after the previous one (None for the first)."""
+    def add_keyframe(self, keyframe: Keyframe, delta=None, delta_cov=None, parent: int | None = None,
+                     travelled_m: float | None = None) -> None:
+        """A keyframe, ``delta`` (3,) with covariance (3, 3) after keyframe ``parent`` (default the previous
+        one; None for the first). ``travelled_m``: the distance driven since the previous keyframe, when it
+        is not the edge's (the keyframe is made off an old one)."""
+        n = len(self.keyframes)
         self.keyframes.append(keyframe)
         self.scans.append(keyframe.scan)
         if delta is None:
             self._chain.append(keyframe.odom)
+            self._parent.append(-1)
+            self._segment.append(0)
             self._path.append(0.0)
             self._drift.append((0.0, 0.0))
-        else:
-            self._chain.append(compose(self._chain.last, delta))
-            self._path.append(self._path.last + float(np.hypot(delta[0], delta[1])))
-            self._drift.append(self._drift.last + (delta_cov[0, 0] + delta_cov[1, 1], delta_cov[2, 2]))
+            return
+        parent = n - 1 if parent is None else parent
+        self._chain.append(compose(self._chain.view[parent], delta))
+        self._parent.append(parent)
+        self._segment.append(self._segment.last if parent == n - 1 else self._segment.last + 1)
+        step = float(np.hypot(delta[0], delta[1])) if travelled_m is None else travelled_m
+        self._path.append(self._path.last + step)
+        self._drift.append(self._drift.last + (delta_cov[0, 0] + delta_cov[1, 1], delta_cov[2, 2]))
 
     def scan_poses(self, keyframe_poses: np.ndarray) -> np.ndarray:
         """(n, 3) map-frame pose of every processed scan, from keyframe poses (k, 3)."""

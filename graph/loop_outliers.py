@@ -108,8 +108,8 @@ def loop_inliers(poses: np.ndarray, prior: tuple[np.ndarray, np.ndarray], known:
     """GNC's verdict on each loop, and the poses it reached.
 
     poses (n, 3) the current estimate, the start; prior (pose (3,), sigmas (3,)) on keyframe 0;
-    known: sequential edges (i, i + 1), one per keyframe, and other known inliers; loops: the
-    candidates. A loop whose residual at GNC's optimum stays beyond ``inlier_chi2`` (weight
+    known: sequential edges (i, i + 1) and other known inliers (a keyframe made off an old one,
+    graph.revisit, has its edge from that one instead); loops: the candidates. A loop whose residual at GNC's optimum stays beyond ``inlier_chi2`` (weight
     < 0.5) is an outlier. Returns (inlier (len(loops),) bool, poses (n, 3)): GNC's optimum at
     the keyframes it kept, the others carried along rigidly with the keyframe before them.
     """
@@ -119,18 +119,26 @@ def loop_inliers(poses: np.ndarray, prior: tuple[np.ndarray, np.ndarray], known:
     touched = {0, n - 1}
     for c in other + loops:
         touched.update((c.i, c.j))
+    # a keyframe made off an old one has no edge from the one before: a chain ends there
+    gaps = [k for k in range(n - 1) if k not in chain]
+    touched.update(gaps)
+    touched.update(k + 1 for k in gaps)
     kept = sorted(touched)
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*map(float, prior[0])),
                                      gtsam.noiseModel.Diagonal.Sigmas(np.asarray(prior[1], float))))
     known_indices = [0]
-    steps = np.array([chain[k].measurement for k in range(n - 1)]).reshape(-1, 3)
-    step_covs = _inverse_psd(np.array([chain[k].information for k in range(n - 1)]).reshape(-1, 3, 3))
+    identity = Constraint(0, 1, np.zeros(3), np.eye(3))     # stands in for a missing link; never folded
+    links = [chain.get(k, identity) for k in range(n - 1)]
+    steps = np.array([c.measurement for c in links]).reshape(-1, 3)
+    step_covs = _inverse_psd(np.array([c.information for c in links]).reshape(-1, 3, 3))
     bounds = np.asarray(kept, dtype=np.int64)
     folded, folded_cov = np.empty((len(kept) - 1, 3)), np.empty((len(kept) - 1, 3, 3))
     _fold(np.ascontiguousarray(steps), np.ascontiguousarray(step_covs), bounds, folded, folded_cov)
     folded_info = _inverse_psd(folded_cov)
     for s, (a, b) in enumerate(zip(kept[:-1], kept[1:])):
+        if b == a + 1 and a not in chain:
+            continue
         graph.add(_between(a, b, folded[s], folded_info[s]))
         known_indices.append(graph.size() - 1)
     for c in other:

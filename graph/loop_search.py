@@ -52,6 +52,10 @@ class LoopSearch:
         self._big = False                  # the loops added move the estimate far: land them by a batch
         self.seconds = {"loop_search": 0.0, "optimisation": 0.0}
 
+    def poses_with(self, k: int, estimate: np.ndarray) -> np.ndarray:
+        """(k + 1, 3) keyframe estimates, keyframe k's (not in the graph yet) given."""
+        return self._search_poses(k, estimate)
+
     def estimate_moved(self) -> None:
         """Something other than a loop moved old keyframes (a batch, spots, refinement)."""
         self._poses = None
@@ -68,7 +72,8 @@ class LoopSearch:
         poses = self._search_poses(k, estimate)
         j = self.closer.propose(k, poses, track.path_m, track.drift_var)
         if j is not None:
-            job = self.closer.prepare(j, k, poses, track.chain, track.drift_var, track.scans, points_base)
+            job = self.closer.prepare(j, k, poses, track.chain, track.drift_var, track.scans, points_base,
+                                      track.segment)
             if job is not None:
                 self._inflight = (job, self._submit(job), poses, track.drift_var)
         self._poses = None if loops else poses[:k]      # a loop moves old keyframes: read them afresh

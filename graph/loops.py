@@ -271,12 +271,22 @@ class LoopCloser:
         self.counters.candidates += 1
         return int(eligible[near][np.argmin(d[near])])
 
+    def relative_sigma(self, j, k: int, drift_var: np.ndarray, dist_m) -> tuple[np.ndarray, np.ndarray]:
+        """Relative (sigma_xy m, sigma_theta rad) of keyframe k w.r.t. keyframes j (m,), dist_m apart."""
+        return self._relative_sigma(j, k, drift_var, dist_m)
+
+    def note_revisit(self, j: int, k: int) -> None:
+        """Keyframe k was made off old keyframe j after a revisit (graph.revisit): as good as a loop
+        between them for pacing the search and bounding the drift."""
+        m = LoopMatch(j, k, np.zeros(3), np.eye(3), np.zeros(3), None)
+        self._last = self._anchor = m
+
     def _relative_sigma(self, j, k: int, drift_var: np.ndarray, dist_m):
         """Relative (sigma_xy m, sigma_theta rad) of k w.r.t. j: along the chain, or via the last loop
         that pins both axes."""
         j = np.atleast_1d(j)
         dv = np.abs(drift_var[k] - drift_var[j])                     # (m, 2)
-        if self._anchor is not None:
+        if self._anchor is not None and self._anchor.k < drift_var.shape[0]:
             # a corridor loop is no shortcut: it leaves the drift along the corridor as it was
             lj, lk = self._anchor.j, self._anchor.k
             via = np.abs(drift_var[k] - drift_var[lk]) + np.abs(drift_var[j] - drift_var[lj]) + 1e-4
@@ -292,12 +302,12 @@ class LoopCloser:
         return None if job is None else self.finish(job, self.verifier.run(job))
 
     def prepare(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
-                scans: list[OrientedScan], source: np.ndarray) -> VerifyJob | None:
+                scans: list[OrientedScan], source: np.ndarray, segments: np.ndarray | None = None) -> VerifyJob | None:
         """Candidate j for keyframe k as a self-contained job (``LoopVerifier.run``); None without a local map.
 
         poses (n, 3) global estimates (for the guess and the search window); chain (n, 3) poses
         composed from sequential edges only (for placing j's neighbours consistently); source
-        (m, 2) k's points, base frame.
+        (m, 2) k's points, base frame; segments (n,) graph.keyframes' runs of chained keyframes.
         """
         cfg = self.cfg
         guess = between(poses[j], poses[k])
@@ -311,6 +321,12 @@ class LoopCloser:
         # A local map keeps the keyframes it was first made of: the same map whichever process
         # makes it, and however often its cache there is emptied
         lo, hi = self._extents.get(key, (max(0, j - half), min(len(scans), j + half + 1, k - 1)))
+        if segments is not None and key not in self._extents:
+            # only keyframes chained to j: across a revisit's start the chain poses do not agree
+            same = segments[lo:hi] == segments[j]
+            run = np.flatnonzero(~same)
+            before, after = run[run < j - lo], run[run > j - lo]
+            lo, hi = lo + (int(before[-1]) + 1 if before.size else 0), lo + (int(after[0]) if after.size else hi - lo)
         if hi <= lo:
             self._last_failure = k
             self.last_reason = "no local map"

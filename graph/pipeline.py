@@ -27,6 +27,7 @@ from graph.local_matching import inverse_psd
 from graph.loop_search import LoopSearch
 from graph.measurement_input import MeasurementInput
 from graph.refinement import refinement_constraints
+from graph.revisit import Revisits, transfer
 from graph.sequential import SequentialMatching
 from graph.snapshot import Snapshot
 from graph.spot_map import SpotAssociator, SpotRecord
@@ -70,6 +71,7 @@ class SlamPipeline:
                                  self._graph, self._track, self._worker)
         self._search_loops = c.loop_closure.enabled and matching
         self._lines = LineLandmarks(c.lines, self._base2laser, self._graph) if c.lines.enabled and matching else None
+        self._revisits = Revisits(c, self._sequential.icp, self._track)
         self._spots = SpotAssociator(c.spots)
         self._pending_spots: list[tuple[float, int, SpotMeasurement, float | None, float | None]] = []
         self._spot_records: list[SpotRecord] = []
@@ -169,6 +171,9 @@ class SlamPipeline:
             self._sequential.keyframe_added(track, None)
             return
 
+        if self._revisits.anchor is not None:
+            self._revisit_scan(scan, odom, odom_cov, oriented, points_laser)
+            return
         last = track.last
         # Odometry increment from the last keyframe, with its covariance
         delta_odom, cov_odom = increment_with_covariance(last.odom, last.odom_cov, odom, odom_cov, self._noise)
@@ -177,20 +182,99 @@ class SlamPipeline:
             track.add_scan(scan.stamp, odom, last.node, inc.delta)
             return
         estimate = compose(self._graph.pose(last.node), inc.delta)
+        if self._anchor_to_old(scan, odom, odom_cov, oriented, estimate, last.node):
+            return
+        self._add_keyframe(scan, odom, odom_cov, oriented, points_laser, last.node, inc, estimate)
+
+    def _add_keyframe(self, scan: LaserScan, odom, odom_cov, oriented, points_laser, parent: int, inc, estimate,
+                      from_old: bool = False) -> None:
+        """The scan as a new keyframe, its edge ``inc`` from keyframe ``parent`` (the last keyframe, or the
+        old one a revisit leaves from)."""
+        track = self._track
         node = self._graph.add_next(estimate)
-        self._graph.add_between(last.node, node, inc.delta,
-                                inverse_psd(start_to_end_frame(inc.delta, inc.covariance)), inc.kind)
-        track.add_keyframe(Keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser),
-                           inc.delta, inc.covariance)
+        self._graph.add_between(parent, node, inc.delta, inverse_psd(start_to_end_frame(inc.delta, inc.covariance)),
+                                inc.kind)
+        travelled = None
+        if from_old:
+            last = track.last
+            travelled = float(np.hypot(*between(last.odom, odom)[:2]))
+        track.add_keyframe(Keyframe(node, track.scan_count, scan.stamp, odom, odom_cov, oriented, points_laser),
+                           inc.delta, inc.covariance, parent, travelled)
         track.add_scan(scan.stamp, odom, node, np.zeros(3))
+        if from_old and self._search_loops:
+            self._loops.closer.note_revisit(parent, node)
         if self._lines is not None:
             self._lines.keyframe(node, estimate, points_laser, scan.angle_increment)
         if self._search_loops and self._loops.keyframe(node, oriented.points, estimate):
             self._loops.land()
+            self._revisits.forget_maps()
             self._since_update = 0
         else:
             self._update_graph()
-        self._sequential.keyframe_added(track, inc)
+        self._sequential.keyframe_added(track, None if from_old else inc)
+
+    def _keyframe_poses(self) -> np.ndarray:
+        """(k, 3) every keyframe's estimate, as the loop search reads them."""
+        track = self._track
+        return self._loops.poses_with(len(track), self._graph.pose(track.last.node))[:-1]
+
+    def _anchor_to_old(self, scan: LaserScan, odom, odom_cov, oriented, estimate, last_node: int) -> bool:
+        """A would-be keyframe near an old one, with the estimate certain enough: anchor the scan to the
+        old keyframe instead (graph.revisit). True when it did."""
+        if not (self.config.keyframes.reuse and self._search_loops):
+            return False
+        track = self._track
+        poses = self._loops.poses_with(len(track), estimate)[:-1]
+        near = self._revisits.candidates(poses, estimate)
+        if not near.size:
+            return False
+        d = np.hypot(*(poses[near, :2] - estimate[:2]).T)
+        sig_xy, sig_th = self._loops.closer.relative_sigma(near, last_node, track.drift_var, d)
+        certain = np.flatnonzero(self._revisits.certain_enough(sig_xy, sig_th))
+        if not certain.size:
+            self._revisits.counters["refused"] += 1
+            return False
+        j, sig_xy, sig_th = int(near[certain[0]]), float(sig_xy[certain[0]]), float(sig_th[certain[0]])
+        matcher = self._revisits.matcher(j, lambda: poses)
+        guess = between(poses[j], estimate)
+        prior = np.diag([sig_xy ** 2, sig_xy ** 2, sig_th ** 2]) + 1e-8 * np.eye(3)
+        inc = self._sequential.fused(matcher, oriented.points, guess, prior, guess)
+        if not self._revisits.good_enough(inc.match, guess, prior):
+            self._revisits.counters["refused"] += 1
+            return False
+        self._revisits.anchor_at(j, inc.delta, inc.covariance, odom, odom_cov, scan.stamp, switch=False)
+        self._revisits.counters["anchored_scans"] += 1
+        track.add_scan(scan.stamp, odom, j, inc.delta)
+        return True
+
+    def _revisit_scan(self, scan: LaserScan, odom, odom_cov, oriented, points_laser) -> None:
+        """A scan while anchored to an old keyframe: matched against its local map; anchored on to the old
+        keyframe nearest once it has moved a keyframe's distance, or a new keyframe when none is near or
+        the match is lost."""
+        rv, track = self._revisits, self._track
+        a = rv.anchor
+        delta_odom, cov_odom = increment_with_covariance(a.odom, a.odom_cov, odom, odom_cov, self._noise)
+        guess, cov_guess = rv.guess(self._sequential.calibrated(delta_odom), cov_odom)
+        inc = self._sequential.fused(rv.matcher(a.node, self._keyframe_poses), oriented.points, guess, cov_guess,
+                                     delta_odom)
+        moved = rv.moved_from_anchoring(inc.delta)
+        lost = inc.match is None
+        if not lost and not self._sequential.is_keyframe(moved, scan.stamp - a.stamp):
+            rv.counters["anchored_scans"] += 1
+            track.add_scan(scan.stamp, odom, a.node, inc.delta)
+            return
+        poses = self._keyframe_poses()
+        map_pose = compose(poses[a.node], inc.delta)
+        near = np.zeros(0, dtype=np.int64) if lost else rv.candidates(poses, map_pose)
+        j = int(near[0]) if near.size else None
+        if j is not None:
+            rel, cov = transfer(inc.delta, inc.covariance, between(poses[a.node], poses[j]))
+            rv.anchor_at(j, rel, cov, odom, odom_cov, scan.stamp, switch=True)
+            rv.counters["anchored_scans"] += 1
+            track.add_scan(scan.stamp, odom, j, rel)
+            return
+        rv.release()
+        self._add_keyframe(scan, odom, odom_cov, oriented, points_laser, a.node, inc, map_pose, from_old=True)
 
     # Keyframes without a loop are handed to iSAM2 this many at a time: their edges chain on from the
     # last optimised one, so until then their estimates are its pose composed with the edges, and
@@ -243,6 +327,7 @@ class SlamPipeline:
         if constraints:
             self._graph.reoptimise_batch(final=True)
             self._loops.estimate_moved()
+            self._revisits.forget_maps()
         c.refinement_constraints += len(constraints)
         c.refinement_corridor += sum(r.corridor for r in constraints)
         self._add_time("refinement", t0)
@@ -289,6 +374,7 @@ class SlamPipeline:
             "refinement": {"keyframes_refined": c.refined, "constraints": c.refinement_constraints,
                            "corridor": c.refinement_corridor},
             "odometry_calibration": self._sequential.calibration.summary(),
+            "revisits": dict(self._revisits.counters, anchored=self._revisits.anchor is not None),
             "timings_s": {k: round(v, 4) for k, v in timings.items()},
         }
 

@@ -47,15 +47,23 @@ class SequentialMatching:
 
     def increment(self, points_base: np.ndarray, delta_odom: np.ndarray, cov_odom: np.ndarray) -> Increment:
         """The scan (points (m, 2), base frame) relative to the last keyframe, odometry increment given."""
-        raw = delta_odom
-        if self.config.odometry_calibration:
-            delta_odom = self.calibration.correct(delta_odom)
+        return self.fused(self.matcher, points_base, self.calibrated(delta_odom), cov_odom, delta_odom)
+
+    def calibrated(self, delta_odom: np.ndarray) -> np.ndarray:
+        """The odometry increment with the learnt systematic error removed (when calibration is on)."""
+        return self.calibration.correct(delta_odom) if self.config.odometry_calibration else delta_odom
+
+    def fused(self, matcher: SubmapMatcher | None, points_base: np.ndarray, guess: np.ndarray, cov_guess: np.ndarray,
+              raw: np.ndarray) -> Increment:
+        """The scan's pose in the frame of ``matcher``'s local map: its match from ``guess`` (3,) with
+        covariance (3, 3), fused with the guess (or either alone, by the fusion mode)."""
         mode = self.config.fusion
-        if (mode is FusionMode.odometry or self.matcher.reference is None
+        if (mode is FusionMode.odometry or matcher is None or matcher.reference is None
                 or points_base.shape[0] < self.icp.min_inliers):
-            return Increment(delta_odom, cov_odom, "odometry", None, raw)
+            return Increment(guess, cov_guess, "odometry", None, raw)
+        delta_odom, cov_odom = guess, cov_guess
         t0 = time.perf_counter()
-        result = self.matcher.match(points_base, delta_odom, cov_odom)
+        result = matcher.match(points_base, delta_odom, cov_odom)
         t1 = time.perf_counter()
         self.timings_s["scan_matching"] += t1 - t0
         if result is None:
@@ -72,17 +80,18 @@ class SequentialMatching:
     def keyframe_added(self, track: KeyframeTrack, increment: Increment | None) -> None:
         """Learn the odometry calibration from the keyframe's match; make the local map anew.
 
-        The local map holds the last ``submap_keyframes`` keyframes placed by the sequential chain,
-        in the newest keyframe's frame: a loop closure corrects the map globally but must not bend
-        the local one.
+        The local map holds the newest keyframe and the ``submap_keyframes - 1`` its sequential edges
+        come from, placed by the sequential chain, in the newest keyframe's frame: a loop closure
+        corrects the map globally but must not bend the local one.
         """
         if increment is not None and increment.match is not None:
             self.calibration.update(increment.raw_odometry, increment.match.pose, increment.match.information)
         t0 = time.perf_counter()
-        n = self.config.scan_matching.submap_keyframes
-        scans = track.scans[-n:]
-        chain = track.chain[-len(scans):]
-        ref = assemble_reference(between(chain[-1], chain), scans, 0.5 * self.config.scan_matching.voxel_m)
+        # the newest keyframe and those its sequential edges come from, placed by the chain
+        members = track.ancestors(len(track) - 1, self.config.scan_matching.submap_keyframes)[::-1]
+        chain = track.chain
+        ref = assemble_reference(between(chain[members[-1]], chain[members]), [track.scans[i] for i in members],
+                                 0.5 * self.config.scan_matching.voxel_m)
         self.matcher.set_reference(ref if ref.size >= self.icp.min_inliers else None)
         self.timings_s["scan_matching"] += time.perf_counter() - t0
 
