@@ -76,6 +76,11 @@ class ScanMatching(_Strict):
     submap_keyframes: int = Field(
         8, ge=1, le=200, description="recent keyframes in the local map (8 was the best of 6-20 on the shared "
                                      "logs' replicas; README, Results)")
+    min_travel_m: float = Field(
+        0.05, ge=0, description="a scan that moved less than this (and min_turn_rad) since the last matched one, "
+                                "and makes no keyframe, is placed by odometry from it: a fast lidar's scans are "
+                                "not all matched")
+    min_turn_rad: float = Field(0.05, ge=0)
     min_inlier_ratio: float = Field(0.15, ge=0, le=1, description="below it a match is rejected")
     max_rmse_m: float = Field(0.08, gt=0, description="above it a match is rejected")
     basin_check_m: float = Field(0.1, gt=0, description="a match this far from the odometry guess is re-checked near it")

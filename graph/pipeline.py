@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import bisect
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -40,6 +41,7 @@ class _Counters:
     scans_processed: int = 0
     spots_received: int = 0
     spots_before_first_scan: int = 0
+    coasted: int = 0                    # scans placed by odometry since the last matched one
     refined: int = 0                    # keyframes before this one have been refined
     refinement_constraints: int = 0
     refinement_corridor: int = 0        # of which cross-track and heading only
@@ -77,6 +79,7 @@ class SlamPipeline:
         self._spot_records: list[SpotRecord] = []
         self._version = 0
         self._since_update = 0          # keyframes added since the last iSAM2 update
+        self._last_matched: tuple = ()  # (odom, keyframe node, pose in it) of the last scan matched
         self.counters = _Counters()
 
     # ------------------------------------------------------------------ input
@@ -151,20 +154,22 @@ class SlamPipeline:
 
     def _process(self, scan: LaserScan, odom: np.ndarray, odom_cov) -> None:
         odom = np.asarray(odom, float)
+        track = self._track
+        scan_index = track.scan_count
+        self.counters.scans_processed += 1
+        self._odom.prune(scan.stamp)
+        if len(track) and self._coast(scan, odom):
+            return
         sm = self.config.scan_matching
         points_laser = scan.points(max_range_m=self.config.map.max_range_m)
         r = np.hypot(points_laser[:, 0], points_laser[:, 1])
         match_laser = points_laser[(r <= sm.max_range_m) & (r >= sm.min_range_m)]
         oriented = orient_scan(match_laser, scan.angle_increment, self._base2laser, sm.voxel_m)
-        track = self._track
-        scan_index = track.scan_count
-        self.counters.scans_processed += 1
-        self._odom.prune(scan.stamp)
 
         if not len(track):
             node = self._graph.add_first(odom)
             track.add_keyframe(Keyframe(node, scan_index, scan.stamp, odom, odom_cov, oriented, points_laser))
-            track.add_scan(scan.stamp, odom, node, np.zeros(3))
+            self._hang(scan.stamp, odom, node, np.zeros(3))
             if self._lines is not None:
                 self._lines.keyframe(node, odom, points_laser, scan.angle_increment)
             self._update_graph()
@@ -179,12 +184,38 @@ class SlamPipeline:
         delta_odom, cov_odom = increment_with_covariance(last.odom, last.odom_cov, odom, odom_cov, self._noise)
         inc = self._sequential.increment(oriented.points, delta_odom, cov_odom)
         if not self._sequential.is_keyframe(inc.delta, scan.stamp - last.stamp):
-            track.add_scan(scan.stamp, odom, last.node, inc.delta)
+            self._hang(scan.stamp, odom, last.node, inc.delta)
             return
         estimate = compose(self._graph.pose(last.node), inc.delta)
         if self._anchor_to_old(scan, odom, odom_cov, oriented, estimate, last.node):
             return
         self._add_keyframe(scan, odom, odom_cov, oriented, points_laser, last.node, inc, estimate)
+
+    def _hang(self, stamp: float, odom: np.ndarray, node: int, rel: np.ndarray) -> None:
+        """A matched scan (or a keyframe's) hangs off keyframe ``node`` at ``rel`` (3,)."""
+        self._track.add_scan(stamp, odom, node, rel)
+        self._last_matched = (odom, node, np.asarray(rel, float))
+
+    def _coast(self, scan: LaserScan, odom: np.ndarray) -> bool:
+        """A scan that moved less than ``scan_matching.min_travel_m`` / ``min_turn_rad`` since the last
+        matched one, and would make no keyframe: it hangs where the last matched scan did, at that
+        scan's pose and the (calibrated) odometry since. True when it did."""
+        sm = self.config.scan_matching
+        odom0, node, rel0 = self._last_matched
+        step = between(odom0, odom)
+        if math.hypot(step[0], step[1]) >= sm.min_travel_m or abs(step[2]) >= sm.min_turn_rad:
+            return False
+        rel = compose(rel0, self._sequential.calibrated(step))
+        anchor = self._revisits.anchor
+        if anchor is not None:
+            moved, dt = self._revisits.moved_from_anchoring(rel), scan.stamp - anchor.stamp
+        else:
+            moved, dt = rel, scan.stamp - self._track.last.stamp
+        if self._sequential.is_keyframe(moved, dt):
+            return False
+        self._track.add_scan(scan.stamp, odom, node, rel)
+        self.counters.coasted += 1
+        return True
 
     def _add_keyframe(self, scan: LaserScan, odom, odom_cov, oriented, points_laser, parent: int, inc, estimate,
                       from_old: bool = False) -> None:
@@ -200,7 +231,7 @@ class SlamPipeline:
             travelled = float(np.hypot(*between(last.odom, odom)[:2]))
         track.add_keyframe(Keyframe(node, track.scan_count, scan.stamp, odom, odom_cov, oriented, points_laser),
                            inc.delta, inc.covariance, parent, travelled)
-        track.add_scan(scan.stamp, odom, node, np.zeros(3))
+        self._hang(scan.stamp, odom, node, np.zeros(3))
         if from_old and self._search_loops:
             self._loops.closer.note_revisit(parent, node)
         if self._lines is not None:
@@ -244,7 +275,7 @@ class SlamPipeline:
             return False
         self._revisits.anchor_at(j, inc.delta, inc.covariance, odom, odom_cov, scan.stamp, switch=False)
         self._revisits.counters["anchored_scans"] += 1
-        track.add_scan(scan.stamp, odom, j, inc.delta)
+        self._hang(scan.stamp, odom, j, inc.delta)
         return True
 
     def _revisit_scan(self, scan: LaserScan, odom, odom_cov, oriented, points_laser) -> None:
@@ -261,7 +292,7 @@ class SlamPipeline:
         lost = inc.match is None
         if not lost and not self._sequential.is_keyframe(moved, scan.stamp - a.stamp):
             rv.counters["anchored_scans"] += 1
-            track.add_scan(scan.stamp, odom, a.node, inc.delta)
+            self._hang(scan.stamp, odom, a.node, inc.delta)
             return
         poses = self._keyframe_poses()
         map_pose = compose(poses[a.node], inc.delta)
@@ -271,7 +302,7 @@ class SlamPipeline:
             rel, cov = transfer(inc.delta, inc.covariance, between(poses[a.node], poses[j]))
             rv.anchor_at(j, rel, cov, odom, odom_cov, scan.stamp, switch=True)
             rv.counters["anchored_scans"] += 1
-            track.add_scan(scan.stamp, odom, j, rel)
+            self._hang(scan.stamp, odom, j, rel)
             return
         rv.release()
         self._add_keyframe(scan, odom, odom_cov, oriented, points_laser, a.node, inc, map_pose, from_old=True)
@@ -352,6 +383,7 @@ class SlamPipeline:
             "odometry_received": self._input.odometry_received,
             "scans_received": self._input.scans_received,
             "scans_processed": c.scans_processed,
+            "scans_coasted": c.coasted,
             "scans_pending": self._input.scans_pending,
             "scans_without_odometry": self._input.scans_without_odometry,
             "keyframes": len(track),
