@@ -5,6 +5,8 @@ Names carry frames: ``compose(a2b, b2c) -> a2c``, ``invert(a2b) -> b2a``,
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -16,6 +18,11 @@ def wrap_angle(theta):
 def compose(a2b, b2c) -> np.ndarray:
     """Pose of c in a from b in a and c in b; inputs (3,) or (n, 3)."""
     a2b, b2c = np.asarray(a2b, float), np.asarray(b2c, float)
+    if a2b.ndim == 1 and b2c.ndim == 1:      # one pose: scalar arithmetic, a tenth of the array ops' cost
+        x, y, t = a2b.tolist()
+        u, v, w = b2c.tolist()
+        c, s = math.cos(t), math.sin(t)
+        return np.array([x + c * u - s * v, y + s * u + c * v, (t + w + math.pi) % (2.0 * math.pi) - math.pi])
     x, y, t = a2b[..., 0], a2b[..., 1], a2b[..., 2]
     c, s = np.cos(t), np.sin(t)
     return np.stack(
@@ -27,6 +34,10 @@ def compose(a2b, b2c) -> np.ndarray:
 def invert(a2b) -> np.ndarray:
     """Pose of a in b."""
     a2b = np.asarray(a2b, float)
+    if a2b.ndim == 1:
+        x, y, t = a2b.tolist()
+        c, s = math.cos(t), math.sin(t)
+        return np.array([-c * x - s * y, s * x - c * y, (-t + math.pi) % (2.0 * math.pi) - math.pi])
     x, y, t = a2b[..., 0], a2b[..., 1], a2b[..., 2]
     c, s = np.cos(t), np.sin(t)
     return np.stack([-c * x - s * y, s * x - c * y, wrap_angle(-t)], axis=-1)

@@ -254,6 +254,14 @@ class PoseGraph:
         self.batch_optimisations += 1
         self.optimise_s += time.perf_counter() - t0
 
+    def _restart(self, start: gtsam.Values) -> None:
+        """iSAM2 made afresh on every factor, linearised at ``start``."""
+        t0 = time.perf_counter()
+        self._isam = gtsam.ISAM2(self._params)
+        self._isam.update(self._all_factors, start)
+        self._updated()
+        self.optimise_s += time.perf_counter() - t0
+
     def loop_chi2(self, pairs: set[tuple[int, int]] | None = None) -> dict[tuple[int, int], float]:
         """{(i, j): squared Mahalanobis residual at the current estimate} of every loop closure, or of the
         loops between the keyframe ``pairs`` given (their poses read alone)."""
@@ -330,7 +338,9 @@ class PoseGraph:
         for i in range(self._n):
             start.update(X(i), gtsam.Pose2(*map(float, moved[i])))
         if retracted or reinstated or self._all_factors.error(start) < self._all_factors.error(self._estimate):
-            self.reoptimise_batch(start)
+            # GNC's poses are the pose graph's optimum already: iSAM2 restarts from them, and the
+            # keyframes' updates carry the walls' and spots' factors the rest of the way
+            self._restart(start)
         if retracted or reinstated:
             log.info("loop closures the graph contradicts: %s retracted, %s reinstated", retracted, reinstated)
         return retracted, reinstated
