@@ -17,6 +17,8 @@ from numba import njit
 
 # The likelihood is cut to 0 beyond this many sigmas (exp(-0.5 * 4.5**2) = 4e-5)
 TRUNCATION_SIGMAS = 4.5
+# A grid holds at most this many cells (float32: 8 MiB); a wider map gets coarser cells
+MAX_CELLS = 2 ** 21
 
 
 @dataclass(frozen=True)
@@ -36,11 +38,18 @@ class LikelihoodGrid:
 
 
 def build_likelihood_grid(points: np.ndarray, resolution_m: float = 0.05, sigma_m: float = 0.1,
-                          margin_m: float = 2.0) -> LikelihoodGrid:
+                          margin_m: float = 2.0, max_cells: int = MAX_CELLS) -> LikelihoodGrid:
     """Likelihood field of reference points (m, 2), m: each cell holds exp(-d² / 2σ²) of its
-    distance d to the nearest cell holding a point (0 beyond TRUNCATION_SIGMAS σ, and on the border)."""
+    distance d to the nearest cell holding a point (0 beyond TRUNCATION_SIGMAS σ, and on the border).
+
+    A map spread so wide that the grid would pass ``max_cells`` gets coarser cells (and σ at
+    least one cell) instead: the grid's memory is bounded whatever the map."""
     lo = points.min(axis=0) - margin_m
     hi = points.max(axis=0) + margin_m
+    area = float(np.prod((hi - lo) / resolution_m + 1.0))
+    if area > max_cells:
+        resolution_m *= math.sqrt(area / max_cells) * 1.01
+        sigma_m = max(sigma_m, resolution_m)
     shape = np.ceil((hi - lo) / resolution_m).astype(int) + 1
     values = np.zeros((shape[1], shape[0]), dtype=np.float32)
     cells = np.floor((points - lo) / resolution_m).astype(np.int64)

@@ -100,6 +100,10 @@ def map_scan_function(raycaster, max_range_m: float) -> MapScanFn:
     return lambda poses, angles: raycaster.cast(poses, angles, max_range_m).ranges
 
 
+# The finest panoramic grid a scan is laid on (the service's largest scan has 8,192 beams)
+MAX_PANORAMIC_BEAMS = 8192
+
+
 def close_scan(ranges, angle_min_rad: float, angle_increment_rad: float, max_range_m: float):
     """A partial scan laid on the panoramic beam grid, its unseen sector closed (seed 004 §6.1).
 
@@ -107,6 +111,9 @@ def close_scan(ranges, angle_min_rad: float, angle_increment_rad: float, max_ran
     (ranges (N,), angles (N,) rad, seen (N,) bool) with N = round(2π / increment).
     """
     r = np.asarray(ranges, dtype=float).reshape(-1)
+    if not abs(angle_increment_rad) >= 2 * math.pi / MAX_PANORAMIC_BEAMS:
+        raise FrontendError(f"an angle increment of {angle_increment_rad} rad lays more than {MAX_PANORAMIC_BEAMS} "
+                            "beams on the circle")
     n = int(round(2 * math.pi / angle_increment_rad))
     if r.size > n or abs(n * angle_increment_rad - 2 * math.pi) > 1e-6 * n:
         raise FrontendError(f"{r.size} beams {angle_increment_rad} rad apart do not lie on a panoramic grid")

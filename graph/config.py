@@ -55,6 +55,18 @@ class WheelConfig(_Strict):
     use_imu_yaw: bool = Field(True, description="take heading change from the IMU when its stream covers the interval")
 
 
+class MotionLimits(_Strict):
+    """How fast the robot can move: odometry that jumps further between two messages is a new start of
+    its frame (reset, or the robot carried), not motion."""
+
+    max_speed_mps: float = Field(10.0, gt=0, description="m/s")
+    max_turn_rate_rad_s: float = Field(10.0, gt=0, description="rad/s")
+    jump_slack_m: float = Field(0.5, ge=0, description="allowed beyond max_speed_mps between two messages")
+    jump_slack_rad: float = Field(0.5, ge=0)
+    jump_sigma_m: float = Field(1.0, gt=0, description="the motion across a jump: its sigma in position, m")
+    jump_sigma_rad: float = Field(0.5, gt=0, description="and in heading, rad")
+
+
 class FusionMode(str, Enum):
     """How the edge between consecutive keyframes is formed."""
 
@@ -338,6 +350,9 @@ class LocalisationConfig(_Strict):
     global_spacing_m: float = Field(0.5, gt=0, description="hypothesis grid of global localisation")
     global_headings: int = Field(8, ge=1, le=64, description="headings per hypothesis position")
     global_top: int = Field(5, ge=1, le=50, description="best-CAER hypotheses registered by X1SMSM")
+    max_global_rays: float = Field(
+        3e7, gt=0, description="budget of map-scan rays of one global localisation (about 1 s of a core per 1e6); "
+                               "over it the hypothesis grid gets coarser")
 
 
 class SessionConfig(_Strict):
@@ -345,6 +360,7 @@ class SessionConfig(_Strict):
 
     base2laser: Pose2DConfig = Field(default_factory=Pose2DConfig, description="laser pose in the base frame")
     odometry_noise: OdometryNoise = Field(default_factory=OdometryNoise)
+    motion: MotionLimits = Field(default_factory=MotionLimits)
     wheels: WheelConfig = Field(default_factory=WheelConfig)
     background: bool = Field(
         True, description="verify each keyframe's loop candidate in a thread of its own while the session goes on "

@@ -140,15 +140,26 @@ def _from_x1(res, base2laser, cfg) -> MapMatch:
     return MapMatch(base2map, cov, "x1smsm", quality, bool(res.converged))
 
 
+# Map-scans one X1SMSM registration casts, about (measured: a 180-beam scan on a 28 x 16 m floor)
+REGISTRATION_MAP_SCANS = 6400
+
+
 def localise_globally(lmap: LocalisationMap, scan: LaserScan, base2laser: np.ndarray,
                       cfg: LocalisationConfig) -> MapMatch:
     """Seed 004 §8: hypotheses over free space ranked by CAER, the best registered by X1SMSM, then ICP."""
     ranges, angles, seen, max_range = _x1_inputs(scan)
-    hyps = lmap.hypotheses(cfg.global_spacing_m, cfg.global_headings)
+    spacing = cfg.global_spacing_m
+    hyps = lmap.hypotheses(spacing, cfg.global_headings)
+    # Its cost is about N (2 hypotheses + REGISTRATION_MAP_SCANS top) map-scan rays (N the panoramic
+    # beams): over the budget, the hypothesis grid gets coarser until it fits
+    while len(hyps) and ranges.size * (2 * len(hyps) + REGISTRATION_MAP_SCANS * cfg.global_top) > cfg.max_global_rays:
+        spacing *= 2.0
+        hyps = lmap.hypotheses(spacing, cfg.global_headings)
+        log.info("global localisation over its ray budget: hypotheses %.2f m apart", spacing)
     if len(hyps) == 0:
         raise LocalisationFailed("the map has no free cell clear of walls to put a hypothesis on")
     # Hypotheses are laser poses; registration may move each by about the grid spacing
-    params = _x1_params(lmap, cfg, max_range, cfg.global_spacing_m)
+    params = _x1_params(lmap, cfg, max_range, spacing)
     res = global_localise(ranges, angles, lmap.map_scan_function(max_range), hyps, params, top=cfg.global_top,
                           seen=seen, inside_fn=lmap.inside)
     found = _from_x1(res, base2laser, cfg)

@@ -10,16 +10,21 @@ given, runs after every drain (the mapping pipeline places camera spots there).
 from __future__ import annotations
 
 import heapq
+import logging
+import math
 from collections import deque
 from typing import Callable, Iterable
 
 import numpy as np
 
 from frontends.odometry import OdometryBuffer, PoseUncertainty
+from frontends.pose2d import between, compose, invert
 from frontends.scan import LaserScan
 from frontends.wheels import WheelImuOdometry
-from graph.config import WheelConfig
+from graph.config import MotionLimits, WheelConfig
 from graph.errors import OutOfOrder
+
+log = logging.getLogger(__name__)
 
 ScanProcessor = Callable[[LaserScan, np.ndarray, "PoseUncertainty | None"], None]
 
@@ -37,7 +42,7 @@ class MeasurementInput:
     """Orders odometry and scans and hands each scan on with the odometry at its stamp."""
 
     def __init__(self, wheels: WheelConfig, max_odometry_wait_s: float, process: ScanProcessor,
-                 after_drain: Callable[[], None] | None = None):
+                 after_drain: Callable[[], None] | None = None, limits: MotionLimits | None = None):
         self.odometry = OdometryBuffer()
         self._wheel_config = wheels
         self._wheels: WheelImuOdometry | None = None   # raw wheel/IMU integrator, made on first use
@@ -46,6 +51,11 @@ class MeasurementInput:
         self._after_drain = after_drain
         self._pending: deque[LaserScan] = deque()
         self._last_scan_stamp = -np.inf
+        self._limits = limits or MotionLimits()
+        self._last_pose = np.zeros(3)
+        self._rebase: np.ndarray | None = None   # odom frame after its jumps -> the frame before them
+        self._jump_pending = False
+        self.odometry_jumps = 0
         self.odometry_received = 0
         self.scans_received = 0
         self.scans_without_odometry = 0
@@ -54,6 +64,16 @@ class MeasurementInput:
     def scans_pending(self) -> int:
         """Scans waiting for odometry covering their stamps."""
         return len(self._pending)
+
+    def waiting(self) -> str | None:
+        """What the scans waiting wait for, in words; None when none waits."""
+        if not self._pending:
+            return None
+        latest = self.odometry.latest_stamp
+        reach = "no odometry yet" if latest is None else f"odometry reaches {latest:.3f}"
+        return (f"{len(self._pending)} scan(s) wait for odometry covering stamp {self._pending[0].stamp:.3f} "
+                f"({reach}); they go on once it does, or with the last odometry once a scan "
+                f"{self._max_wait_s:g} s newer arrives")
 
     def add_odometry(self, stamp: float, pose, covariance=None, transition=None) -> None:
         """odom2base (3,) at ``stamp``; covariance (3, 3) over x, y, theta or None.
@@ -64,9 +84,40 @@ class MeasurementInput:
         latest = self.odometry.latest_stamp
         if latest is not None and stamp <= latest:
             raise OutOfOrder(f"odometry stamp {stamp} is not after {latest}")
+        pose = np.asarray(pose, float)
+        if self._rebase is not None:
+            pose = compose(self._rebase, pose)
+        if latest is not None and self._implausible(stamp - latest, between(self._last_pose, pose)):
+            # The odometry jumped further than the robot can move: its frame was reset, or the robot
+            # was carried. A new start: the motion across the jump is taken as none, with an
+            # uncertainty wide enough for scan matching to find what it was (``take_jump``)
+            self._rebase = compose(compose(self._last_pose, invert(pose)),
+                                   self._rebase if self._rebase is not None else np.zeros(3))
+            pose = self._last_pose.copy()
+            covariance, transition = None, None
+            self._jump_pending = True
+            self.odometry_jumps += 1
+            log.warning("odometry jumped at stamp %s: taken as a new start of its frame", stamp)
+        if self._rebase is not None and covariance is not None:
+            c, s = np.cos(self._rebase[2]), np.sin(self._rebase[2])
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            covariance = rot @ np.asarray(covariance, float) @ rot.T
+            transition = None
         self.odometry.add(stamp, pose, covariance, transition)
+        self._last_pose = pose
         self.odometry_received += 1
         self.drain()
+
+    def _implausible(self, dt: float, step: np.ndarray) -> bool:
+        """A step between two odometry messages no robot within ``motion`` limits can make."""
+        m = self._limits
+        return bool(math.hypot(step[0], step[1]) > m.max_speed_mps * dt + m.jump_slack_m
+                    or abs(step[2]) > m.max_turn_rate_rad_s * dt + m.jump_slack_rad)
+
+    def take_jump(self) -> bool:
+        """True once after the odometry jumped (the next increment's motion is unknown)."""
+        jumped, self._jump_pending = self._jump_pending, False
+        return jumped
 
     def add_wheel_ticks(self, stamp: float, left_ticks: float, right_ticks: float) -> None:
         """Cumulative wheel encoder counts; integrated into odometry (seed 002 §3.1)."""

@@ -62,7 +62,7 @@ class SlamPipeline:
         c = self.config
         self._base2laser = np.array([c.base2laser.x, c.base2laser.y, c.base2laser.theta])
         self._noise = AlphaNoise(**c.odometry_noise.model_dump())
-        self._input = MeasurementInput(c.wheels, c.max_odometry_wait_s, self._process, self._drain_spots)
+        self._input = MeasurementInput(c.wheels, c.max_odometry_wait_s, self._process, self._drain_spots, c.motion)
         self._odom = self._input.odometry
         self._track = KeyframeTrack()
         self._graph = PoseGraph(cauchy_scale=c.loop_closure.cauchy_scale)
@@ -158,7 +158,8 @@ class SlamPipeline:
         scan_index = track.scan_count
         self.counters.scans_processed += 1
         self._odom.prune(scan.stamp)
-        if len(track) and self._coast(scan, odom):
+        jumped = self._input.take_jump()
+        if len(track) and not jumped and self._coast(scan, odom):
             return
         sm = self.config.scan_matching
         points_laser = scan.points(max_range_m=self.config.map.max_range_m)
@@ -182,6 +183,9 @@ class SlamPipeline:
         last = track.last
         # Odometry increment from the last keyframe, with its covariance
         delta_odom, cov_odom = increment_with_covariance(last.odom, last.odom_cov, odom, odom_cov, self._noise)
+        if jumped:
+            m = self.config.motion
+            cov_odom = cov_odom + np.diag([m.jump_sigma_m ** 2, m.jump_sigma_m ** 2, m.jump_sigma_rad ** 2])
         inc = self._sequential.increment(oriented.points, delta_odom, cov_odom)
         if not self._sequential.is_keyframe(inc.delta, scan.stamp - last.stamp):
             self._hang(scan.stamp, odom, last.node, inc.delta)
@@ -367,6 +371,10 @@ class SlamPipeline:
         """Stop the session's background thread (the session ends)."""
         self._worker.close()
 
+    def release(self) -> None:
+        """The session is idle: give back the background thread (the next job starts one again)."""
+        self._worker.close()
+
     def line_landmarks(self) -> dict[int, np.ndarray]:
         """{k: (ρ m, α rad)} optimised line landmarks, map frame (empty unless lines are enabled)."""
         return self._graph.line_landmarks()
@@ -385,7 +393,9 @@ class SlamPipeline:
             "scans_processed": c.scans_processed,
             "scans_coasted": c.coasted,
             "scans_pending": self._input.scans_pending,
+            "waiting": self._input.waiting(),
             "scans_without_odometry": self._input.scans_without_odometry,
+            "odometry_jumps": self._input.odometry_jumps,
             "keyframes": len(track),
             "last_stamp": float(track.scan_stamps[-1]) if track.scan_count else None,
             "scan_matching": dict(self._sequential.matcher.counters.__dict__),

@@ -74,6 +74,12 @@ class OdometrySourceConflict(InvalidBatch):
     title, slug = "One odometry source per session", "odometry-source-conflict"
 
 
+class SessionFailed(ServiceError):
+    """The session's pipeline stopped on an error: it takes no more batches (its log is kept; delete it)."""
+
+    status, title, slug = 409, "Session failed", "session-failed"
+
+
 class LimitExceeded(ServiceError):
     """A request is over a documented size limit (see server.settings.Settings)."""
 

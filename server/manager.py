@@ -21,6 +21,7 @@ from server.errors import (
     IdempotencyKeyReused,
     ServiceFull,
     SessionBacklogged,
+    SessionFailed,
     SessionLimit,
     UnknownSession,
 )
@@ -188,6 +189,9 @@ class SessionManager:
         A batch already stored is acknowledged again (duplicate) whatever the backlog; the backlog
         limit counts batches accepted since start-up only (replaying the stored log is not a backlog)."""
         worker = self.worker(session_id)
+        if worker.failure is not None:
+            raise SessionFailed(f"the session's pipeline stopped on an error and takes no more batches "
+                                f"({worker.failure}); its log is kept: delete the session to start afresh", [])
         payload = batch.payload()
         backlog = worker.backlog_batches
         if self._max_pending is not None and backlog >= self._max_pending:

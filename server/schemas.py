@@ -60,8 +60,10 @@ class SessionStatus(BaseModel):
     imu_accepted: int = 0
     imu_processed: int = 0
     scans_accepted: int
-    scans_processed: int = Field(description="scans handed to the pipeline")
+    scans_processed: int = Field(description="scans the pipeline has placed (matched, or by odometry)")
+    scans_handed: int = Field(0, description="scans handed to the pipeline: scans_processed + scans_pending")
     scans_pending: int = Field(0, description="scans the pipeline holds, waiting for odometry")
+    waiting: str | None = Field(None, description="what the scans pending wait for, in words")
     keyframes: int = 0
     last_odometry_stamp: float | None = None
     last_scan_stamp: float | None = None
@@ -70,8 +72,9 @@ class SessionStatus(BaseModel):
     odometry_source: str | None = Field(
         None, description="odometry (poses) | wheels (raw ticks and IMU); set by the first batch carrying either")
     snapshot_version: int = 0
-    errors: int = Field(0, description="exceptions the pipeline raised (the worker kept going)")
-    last_error: str | None = None
+    errors: int = Field(0, description="measurements the pipeline refused (the worker went on), and the error that "
+                                       "failed the session, if one did (state failed)")
+    last_error: str | None = Field(None, description="the last of them; when the state is failed, why")
     pipeline: dict[str, Any] = Field(default_factory=dict, description="the pipeline's own counters and optimiser figures")
 
 

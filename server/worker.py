@@ -12,8 +12,9 @@ is catching up on a backlog, when it publishes at most every
 covariances ("settled"); the delay keeps marginals off the path of a robot
 streaming small batches.
 
-Pipeline exceptions are logged, counted and shown in the status; the worker
-keeps going with the next measurement.
+A measurement the core refuses (a CairnError) is logged, counted and dropped, and the worker
+goes on; any other exception means the pipeline can go no further: the session's state is
+``failed`` with the error, and the service refuses its further batches (409) until it is deleted.
 
 Workers may share :class:`ComputeSlots`, held while a worker applies a batch or
 publishes: with N slots at most N workers compute at once, whatever the number
@@ -37,6 +38,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from frontends.scan import LaserScan
+from frontends.errors import CairnError
 from graph.config import SessionConfig
 from graph.measurement_input import raw_odometry_in_order
 from graph.snapshot import Snapshot
@@ -51,8 +53,9 @@ PipelineFactory = Callable[[SessionConfig], Any]
 FETCH_BATCHES = 16         # batches read from the store per round trip
 PUBLISH_INTERVAL_S = 0.2   # while catching up, publish at most this often
 SETTLE_AFTER_S = 0.5       # idle this long before computing covariances (a flush does not wait)
-RELEASE_AFTER_S = 30.0     # settled and idle this long: the pipeline gives back its child process
+RELEASE_AFTER_S = 30.0     # settled and idle this long: the pipeline gives back its background thread
 TURN_MESSAGES = 500        # odometry / wheel / IMU messages applied in one turn of the compute slots
+STORE_RETRY_S = 1.0        # a store read that failed is tried again after this
 
 
 def default_pipeline(config: SessionConfig):
@@ -66,6 +69,10 @@ def _turns(items: list, size: int):
     """``items`` in consecutive chunks of at most ``size``."""
     for start in range(0, len(items), size):
         yield items[start:start + size]
+
+
+class _PipelineFailed(Exception):
+    """The pipeline raised an error it cannot recover from: the session stops processing."""
 
 
 class ComputeSlots:
@@ -144,9 +151,10 @@ class SessionWorker:
         self._processed_seq = 0   # worker thread only; may run ahead of _published.seq
         self._published_at = 0.0
         self._state = "starting"
+        self.failure: str | None = None   # why the pipeline stopped, when it failed
         self._errors = 0
         self._last_error: str | None = None
-        self._released = False          # the pipeline gave back its child process (RELEASE_AFTER_S)
+        self._released = False          # the pipeline gave back its background thread (RELEASE_AFTER_S)
         self._odometry_processed = 0
         self._scans_processed = 0
         self._wheels_processed = 0
@@ -223,10 +231,12 @@ class SessionWorker:
             "state": state,
             "batches_processed": pub.seq,
             "odometry_processed": pub.odometry_processed,
-            "scans_processed": pub.scans_processed,
+            "scans_processed": int(pub.pipeline_status.get("scans_processed", pub.scans_processed)),
+            "scans_handed": pub.scans_processed,
             "wheels_processed": pub.wheels_processed,
             "imu_processed": pub.imu_processed,
             "scans_pending": int(pub.pipeline_status.get("scans_pending", 0)),
+            "waiting": pub.pipeline_status.get("waiting"),
             "keyframes": int(pub.pipeline_status.get("keyframes", len(pub.snapshot.keyframe_index))),
             "snapshot_version": pub.snapshot.version,
             "errors": errors,
@@ -247,8 +257,12 @@ class SessionWorker:
         self._set_state("running")
         try:
             self._serve(pipeline)
+        except _PipelineFailed as exc:
+            with self._cond:
+                self.failure = str(exc)
+            self._set_state("failed")
         finally:
-            close = getattr(pipeline, "close", None)    # its child process of frontend jobs, if any
+            close = getattr(pipeline, "close", None)    # its background thread, if any
             if close is not None:
                 self._guard(close)
 
@@ -259,7 +273,7 @@ class SessionWorker:
             if action == "stop":
                 return
             if action == "release":
-                release = getattr(pipeline, "release", None)   # its child process, until there is work again
+                release = getattr(pipeline, "release", None)   # its background thread, until there is work again
                 if release is not None:
                     self._guard(release)
                 self._released = True
@@ -309,8 +323,16 @@ class SessionWorker:
                 self._cond.wait(wait_s)
 
     def _process_some(self, pipeline) -> bool:
-        """Apply the next few stored batches, publishing unless a backlog makes that wasteful."""
-        batches = self._store.batches_after(self.session_id, self._processed_seq, FETCH_BATCHES)
+        """Apply the next few stored batches, publishing unless a backlog makes that wasteful. A store
+        that cannot be read now (an I/O error) is retried after a second: the batches are in it."""
+        try:
+            batches = self._store.batches_after(self.session_id, self._processed_seq, FETCH_BATCHES)
+        except Exception as exc:
+            log.exception("session %s: cannot read its stored batches; retrying", self.session_id)
+            self._record_error(exc)
+            with self._cond:
+                self._cond.wait_for(lambda: self._stopping, timeout=STORE_RETRY_S)
+            return True
         for batch in batches:
             self._apply(pipeline, batch)
             self._processed_seq = batch.seq
@@ -377,14 +399,21 @@ class SessionWorker:
             self._cond.notify_all()
 
     def _guard(self, call, *args, **kwargs):
-        """Run a pipeline call; log and count an exception instead of dying on it."""
+        """Run a pipeline call. A measurement the core refuses (a CairnError: out of order, a spot off
+        its camera) is logged, counted and dropped; any other exception leaves the pipeline in no state
+        to go on, so the session fails (``_PipelineFailed``)."""
         try:
             return call(*args, **kwargs)
+        except CairnError as exc:
+            log.warning("session %s: pipeline call %s refused a measurement: %s", self.session_id,
+                        getattr(call, "__name__", "add_scan"), exc)
+            self._record_error(exc)
+            return None
         except Exception as exc:
             log.exception("session %s: pipeline call %s failed", self.session_id,
                           getattr(call, "__name__", "add_scan"))
             self._record_error(exc)
-            return None
+            raise _PipelineFailed(f"{type(exc).__name__}: {exc}") from exc
 
     def _count_pipeline_figures(self, pipeline_status: dict[str, Any]) -> None:
         """Add what the pipeline did since the last publish to the process-wide metrics."""

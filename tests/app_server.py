@@ -51,14 +51,15 @@ class GatedPipeline:
 class AppServer:
     """``with AppServer(data_dir, gate, max_pending_batches=2) as server: server.client() ...``
 
-    Settings beyond ``data_dir`` and ``port`` are passed to :class:`server.settings.Settings`.
+    Settings beyond ``data_dir`` and ``port`` are passed to :class:`server.settings.Settings`;
+    ``pipeline_factory`` (config -> pipeline) replaces the gated one.
     """
 
-    def __init__(self, data_dir: Path, gate: threading.Event, **settings):
+    def __init__(self, data_dir: Path, gate: threading.Event, pipeline_factory=None, **settings):
         self.settings = Settings(data_dir=Path(data_dir), port=free_port(), **settings)
         self.url = f"http://127.0.0.1:{self.settings.port}"
         self.gate = gate
-        app = create_app(self.settings, pipeline_factory=lambda config: GatedPipeline(gate))
+        app = create_app(self.settings, pipeline_factory=pipeline_factory or (lambda config: GatedPipeline(gate)))
         self._server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.settings.port,
                                                      log_config=None, access_log=False, lifespan="on"))
         self._thread = threading.Thread(target=self._server.run, name="app-server", daemon=True)

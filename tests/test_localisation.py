@@ -131,3 +131,30 @@ def test_a_wheel_slip_is_caught_by_matching_the_scan_against_the_previous_one():
     # Odometry alone puts the prediction 0.3 m off, and the map match does not pull it back here
     assert errors[True] < 0.06 and errors[False] > 0.15, errors
     assert counters[True] >= 110 and counters[False] == 0
+
+
+def test_global_localisation_keeps_to_its_ray_budget(monkeypatch):
+    """A hypothesis grid far too fine for the budget is coarsened until it fits, and still localises."""
+    import graph.localisation as loc
+
+    walls = l_shaped_floor().walls
+    truth = np.array([9.0, 5.0, -1.0])
+    scan = panoramic_scans(walls, [truth], [0.0], np.random.default_rng(2))[0]
+    lmap = LocalisationMap(floor_grid(walls))
+    counted = []
+    real = LocalisationMap.hypotheses
+    monkeypatch.setattr(LocalisationMap, "hypotheses",
+                        lambda self, spacing, headings: counted.append(len(h := real(self, spacing, headings))) or h)
+    m = localise_globally(lmap, scan, np.zeros(3), localisation_config(global_spacing_m=0.05, global_headings=1,
+                                                                        max_global_rays=2.0e7).localisation)
+    n_beams = 358
+    assert n_beams * (2 * counted[-1] + loc.REGISTRATION_MAP_SCANS * 5) <= 2.0e7 < n_beams * 2 * counted[0]
+    assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.2, m.pose
+
+
+def test_a_scan_too_fine_for_any_panoramic_grid_is_refused():
+    from frontends.errors import FrontendError
+    from frontends.x1smsm import close_scan
+
+    with pytest.raises(FrontendError, match="beams on the circle"):
+        close_scan(np.ones(10), 0.0, 1e-7, 30.0)
