@@ -307,8 +307,10 @@ def test_flush_then_trajectory_follows_the_drive(http, run):
     traj = http.get(f"/v1/sessions/{sid}/trajectory", params={"covariance": True}).json()
     poses = np.array([[p["x"], p["y"], p["theta"]] for p in traj["poses"]])
     assert [p["stamp"] for p in traj["poses"]] == pytest.approx(run.stamps.tolist())
-    # the map frame starts at the first odometry pose, which the simulator puts at the true start
-    assert np.abs(poses[:, :2] - run.true_poses[:, :2]).max() < 0.3
+    # the map frame starts at the first odometry pose, which the simulator puts at the true start; the
+    # service reaches 0.024 m at most on this short, low-noise drive (tests/test_replay_e2e.py tells
+    # matching from odometry on longer ones)
+    assert np.abs(poses[:, :2] - run.true_poses[:, :2]).max() < 0.03
     assert traj["covariance_available"] and len(traj["poses"][-1]["covariance"]) == 9
 
 

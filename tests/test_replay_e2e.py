@@ -52,9 +52,11 @@ def assert_map_shows_walls_and_free_space(png: bytes) -> None:
     image.load()
     gray = np.asarray(image.convert("L"), dtype=np.uint8)
     assert gray.shape[0] > 20 and gray.shape[1] > 20, gray.shape
-    dark, light = (gray < 80).mean(), (gray > 180).mean()
+    # graph.render: occupied near black, free near white, unknown exactly 205: each counted apart
+    dark, light, unknown = (gray < 60).mean(), (gray > 240).mean(), (gray == 205).mean()
     assert dark > 0.002, f"hardly any occupied (dark) cells: {dark:.4%}"
     assert light > 0.05, f"hardly any free (light) cells: {light:.4%}"
+    assert unknown > 0.05, f"hardly any unknown (grey 205) cells: {unknown:.4%}"
 
 
 def report(label: str, errors: np.ndarray, odometry_errors: np.ndarray) -> str:
@@ -90,9 +92,9 @@ def test_intel_slice_with_noisy_odometry(live_server, tmp_path):
     odometry_errors = translation_errors(carmen.odometry, reference)
     summary = report("intel", errors, odometry_errors)
     print(summary)
-    # (odometry: about 8 m rms over these 150 scans; scan matching: a few decimetres)
-    assert np.sqrt(np.mean(errors ** 2)) < 0.15 * np.sqrt(np.mean(odometry_errors ** 2)), summary
-    assert errors.max() < 1.5, summary
+    # (odometry: about 8 m rms over these 150 scans; the service: 0.09 m rms, 0.24 m at most)
+    assert np.sqrt(np.mean(errors ** 2)) < 0.12, summary
+    assert errors.max() < 0.35, summary
 
     assert_map_shows_walls_and_free_space(map_path.read_bytes())
 
@@ -128,9 +130,9 @@ def test_simulated_floor_through_the_cairn_command(live_server, tmp_path):
     odometry_errors = translation_errors(run.odom_poses, run.true_poses)
     summary = report("sim", errors, odometry_errors)
     print(summary)
-    # (odometry: about 0.9 m rms; scan matching on clean walls: a few centimetres)
-    assert np.sqrt(np.mean(errors ** 2)) < 0.25 * np.sqrt(np.mean(odometry_errors ** 2)), summary
-    assert errors.max() < 0.5, summary
+    # (odometry: about 0.9 m rms; the service on clean walls: 0.031 m rms, 0.068 m at most)
+    assert np.sqrt(np.mean(errors ** 2)) < 0.045, summary
+    assert errors.max() < 0.10, summary
 
     assert_map_shows_walls_and_free_space(map_path.read_bytes())
 
