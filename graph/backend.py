@@ -287,7 +287,9 @@ class PoseGraph:
 
     def loop_count(self) -> int:
         """Loop closures in the graph."""
-        return sum(rec.kind == "loop" for rec in self._records)
+        if self._loop_arrays is None:
+            self.loop_chi2(set())              # stacks the loops' arrays
+        return int(self._loop_arrays[0].size)
 
     def retracted_loops(self) -> list[tuple[int, int]]:
         """(i, j) of the loop closures out of the graph (``retract_outlier_loops``)."""
