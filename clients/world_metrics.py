@@ -29,7 +29,7 @@ from frontends.pose2d import between, compose, invert, transform_points
 
 FREE_SIGMA = 10.0        # an information eigen-direction with a larger sigma (m or rad) is left free
 OUTLIER_QUANTILE = 0.99  # an edge beyond this chi-square quantile of its dimension is an outlier
-SAMPLES_PER_SEGMENT = 5  # points along a sighting's segment that vote for its true wall
+SAMPLES_PER_SEGMENT = 9  # points along a sighting's segment that vote for its true wall
 
 
 # -- wall error ------------------------------------------------------------------------
@@ -154,9 +154,9 @@ def line_rows(sightings, keyframe_points, true_keyframe_poses, base2laser, geome
     """One row per line sighting: NEES of its measured line against the true wall, dimension 2.
 
     The sighting's segment is found again among the keyframe's extracted segments (the pipeline's
-    own extraction, deterministic); its true wall is the plan segment nearest to most of
-    ``SAMPLES_PER_SEGMENT`` points along it, placed by the true laser pose. A sighting whose
-    segment is not found again has no row.
+    own extraction, deterministic); its true wall is the plan line (collinear plan segments are
+    one line) nearest to most of ``SAMPLES_PER_SEGMENT`` points along it, placed by the true laser
+    pose. A sighting whose segment is not found again has no row.
     """
     from graph.line_factors import line_error
     from graph.line_map import scan_segments
@@ -181,10 +181,18 @@ def line_rows(sightings, keyframe_points, true_keyframe_poses, base2laser, geome
     if not found:
         return []
     _, index = nearest_primitive(walls, np.concatenate(samples))
+    # Collinear plan segments (a wall broken by doors, pallets side by side) vote as one line
+    lines = np.array([true_wall_line(seg) for seg in walls.segments])
+    # One key per line whatever the segments' directions: normal angle in [0, π), signed ρ
+    angle = np.mod(lines[:, 1], np.pi)
+    signed = np.where(np.isclose(np.mod(lines[:, 1], 2 * np.pi), angle), lines[:, 0], -lines[:, 0])
+    key = np.round(np.column_stack([signed / 1e-3, angle / 1e-4])).astype(np.int64)
+    line_id = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
     rows = []
     for s, idx in zip(found, index.reshape(len(found), SAMPLES_PER_SEGMENT)):
-        wall = int(np.bincount(idx).argmax())
-        e = line_error(true_keyframe_poses[s.node], base2laser, true_wall_line(walls.segments[wall]), s.measured)
+        votes = line_id[idx]
+        wall = int(idx[votes == np.bincount(votes).argmax()][0])
+        e = line_error(true_keyframe_poses[s.node], base2laser, lines[wall], s.measured)
         cov = s.covariance + np.diag(np.square(s.floor_sigmas))
         rows.append({"kind": "line", "nees": float(e @ np.linalg.solve(cov, e)), "dof": 2})
     return rows

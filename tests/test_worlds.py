@@ -322,3 +322,26 @@ def test_an_unknown_world_or_drive_is_refused_by_name():
     with pytest.raises(WorldError, match="world 'home' has no drive 'attic'"):
         world_cases(["home/attic"])
     assert len(world_cases(["home", "hall/cross"], ["medium"], [1, 2])) == 6
+
+
+def test_line_nees_finds_the_true_wall_of_a_segment_across_collinear_pieces():
+    from clients.world_metrics import LineSighting, line_rows
+    from frontends.scan import LaserScan
+    from graph.line_map import scan_segments
+
+    # A wall y = 2 made of 1 m pieces 0.2 m apart, each piece's short sides drawn (pallets side by side):
+    # the segment seen along it must be scored against y = 2, not against a side
+    pieces = [rect for x in np.arange(-6.0, 6.0, 1.2)
+              for rect in ([x, 2.0, x, 2.6], [x + 1.0, 2.0, x + 1.0, 2.6], [x, 2.0, x + 1.0, 2.0])]
+    geometry = Geometry.build(pieces)
+    angles = np.radians(np.arange(30.0, 150.0, 0.5))
+    ranges = cast_rays(geometry, [0.0, 0.0, 0.0], angles, 30.0)
+    ranges = np.where(np.isfinite(ranges), ranges, 30.0)
+    scan = LaserScan(0.0, float(angles[0]), float(np.radians(0.5)), 0.05, 30.0, ranges)
+    points = scan.points()
+    segments = scan_segments(points, scan.angle_increment, 2.0)
+    assert segments
+    sightings = [LineSighting(0, k, np.array([s.rho, s.alpha]), s.covariance, (0.04, 0.035))
+                 for k, s in enumerate(segments)]
+    rows = line_rows(sightings, [points], np.zeros((1, 3)), np.zeros(3), geometry, scan.angle_increment, 2.0)
+    assert len(rows) == len(segments) and all(r["nees"] < 0.5 for r in rows)
