@@ -69,7 +69,10 @@ class LaserSpec:
 
     @property
     def fov_deg(self) -> float:
-        return math.degrees(self.increment_rad * self.n_beams)
+        """Angular span from the first beam to the last, deg; 360 for a full circle."""
+        if self.increment_rad * self.n_beams >= 2 * math.pi - 1e-9:
+            return 360.0
+        return math.degrees(self.increment_rad * (self.n_beams - 1))
 
 
 @dataclass(frozen=True)

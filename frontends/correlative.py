@@ -17,13 +17,15 @@ from numba import njit
 
 # The likelihood is cut to 0 beyond this many sigmas (exp(-0.5 * 4.5**2) = 4e-5)
 TRUNCATION_SIGMAS = 4.5
-# A grid holds at most this many cells (float32: 8 MiB); a wider map gets coarser cells
+# A grid holds at most this many cells (a byte each); a wider map gets coarser cells
 MAX_CELLS = 2 ** 21
+# The likelihood is kept in a byte: this many steps over [0, 1]
+LEVELS = 255
 
 
 @dataclass(frozen=True)
 class LikelihoodGrid:
-    values: np.ndarray      # (H, W) float32 in [0, 1], row = y
+    values: np.ndarray      # (H, W) uint8: the likelihood in [0, 1] in LEVELS steps, row = y
     origin_xy: np.ndarray   # (2,) position of cell (0, 0)'s corner, m
     resolution_m: float
 
@@ -33,7 +35,7 @@ class LikelihoodGrid:
         cx, cy = cells[..., 0], cells[..., 1]
         inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
         out = np.zeros(cells.shape[:-1], dtype=np.float32)
-        out[inside] = self.values[cy[inside], cx[inside]]
+        out[inside] = self.values[cy[inside], cx[inside]] / np.float32(LEVELS)
         return out
 
 
@@ -51,15 +53,15 @@ def build_likelihood_grid(points: np.ndarray, resolution_m: float = 0.05, sigma_
         resolution_m *= math.sqrt(area / max_cells) * 1.01
         sigma_m = max(sigma_m, resolution_m)
     shape = np.ceil((hi - lo) / resolution_m).astype(int) + 1
-    values = np.zeros((shape[1], shape[0]), dtype=np.float32)
+    values = np.zeros((shape[1], shape[0]), dtype=np.uint8)
     cells = np.floor((points - lo) / resolution_m).astype(np.int64)
     reach = int(math.ceil(TRUNCATION_SIGMAS * sigma_m / resolution_m))
     offsets = np.arange(-reach, reach + 1)
     d2 = (offsets[:, None] ** 2 + offsets[None, :] ** 2) * resolution_m ** 2
-    kernel = np.exp(-0.5 * d2 / sigma_m ** 2).astype(np.float32)
-    kernel[d2 > (TRUNCATION_SIGMAS * sigma_m) ** 2] = 0.0
+    kernel = np.round(LEVELS * np.exp(-0.5 * d2 / sigma_m ** 2)).astype(np.uint8)
+    kernel[d2 > (TRUNCATION_SIGMAS * sigma_m) ** 2] = 0
     _stamp_max(values, np.unique(cells[:, 1] * shape[0] + cells[:, 0]), shape[0], kernel)
-    values[0, :] = values[-1, :] = values[:, 0] = values[:, -1] = 0.0
+    values[0, :] = values[-1, :] = values[:, 0] = values[:, -1] = 0
     return LikelihoodGrid(values, lo, resolution_m)
 
 
@@ -108,13 +110,13 @@ def _max_pool(values, size, out):
     rows = np.empty_like(values)
     for y in range(h):
         for x in range(w):
-            m = 0.0
+            m = values[y, x]
             for k in range(max(x - lo, 0), min(x + hi, w - 1) + 1):
                 m = max(m, values[y, k])
             rows[y, x] = m
     for y in range(h):
         for x in range(w):
-            m = 0.0
+            m = rows[y, x]
             for k in range(max(y - lo, 0), min(y + hi, h - 1) + 1):
                 m = max(m, rows[k, x])
             out[y, x] = m
@@ -216,9 +218,9 @@ def _scores_kernel(values, cx, cy, dx, dy, out):
     for r in range(cx.shape[0]):
         for k in range(dx.shape[1]):
             ox, oy = dx[r, k], dy[r, k]
-            acc = 0.0
+            acc = 0
             for p in range(n):
                 x, y = cx[r, p] + ox, cy[r, p] + oy
                 if 0 <= x < w and 0 <= y < h:
                     acc += values[y, x]
-            out[r, k] = acc / n
+            out[r, k] = acc / (n * LEVELS)

@@ -101,7 +101,7 @@ class LoopVerifier:
 
     # Its hits come from consecutive keyframes verified against the same place, so a few maps
     # keep them all.
-    MAX_CACHED_MAPS = 8
+    MAX_CACHED_MAPS = 4
 
     def __init__(self, cfg: LoopClosure, icp: IcpParams, covariance_inflation: float):
         self.cfg = cfg

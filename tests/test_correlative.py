@@ -59,7 +59,7 @@ def test_likelihood_grid_peaks_on_the_points():
     np.testing.assert_allclose(grid.lookup(cells), 1.0)
     far = np.floor((ref_pts.mean(axis=0) + np.array([100.0, 0.0]) - grid.origin_xy) / grid.resolution_m)
     assert grid.lookup(far.astype(int)[None])[0] == 0.0
-    assert grid.values.min() >= 0.0 and grid.values.max() <= 1.0
+    assert grid.values.dtype == np.uint8 and grid.values.max() == 255        # 1.0, in byte steps
 
 
 def _wall(y: float, x0: float = -20.0, x1: float = 20.0, step: float = 0.05) -> np.ndarray:
