@@ -365,6 +365,15 @@ class PoseGraph:
             self.update()
         return self.optimised_poses()
 
+    def current_poses(self) -> np.ndarray:
+        """(n, 3) every keyframe's estimate as it stands, without handing iSAM2 what waits: those not
+        yet handed to it read their initial estimates. Reading it changes nothing later."""
+        optimised = self.optimised_poses()
+        if len(optimised) == self._n:
+            return optimised
+        rest = [self._new_values.atPose2(X(i)) for i in range(len(optimised), self._n)]
+        return np.vstack([optimised, np.array([[p.x(), p.y(), p.theta()] for p in rest]).reshape(-1, 3)])
+
     def optimised_poses(self) -> np.ndarray:
         """(m, 3) iSAM2's estimate of the keyframes it holds (those not yet handed to it left out)."""
         if self._n == 0 or not self._isam.size():
@@ -385,9 +394,11 @@ class PoseGraph:
         """(n, 3, 3) marginal covariances of every keyframe (tangent space), from the full graph."""
         if self._n == 0:
             return np.zeros((0, 3, 3))
-        if self.pending:
-            self.update()             # the factors' keys must all be in the estimate
-        marginals = gtsam.Marginals(self._all_factors, self._estimate)
+        values = self._estimate
+        if self._new_values.size():   # every factor's keys must have a value: iSAM2's, or the initial one
+            values = gtsam.Values(values)
+            values.insert(self._new_values)
+        marginals = gtsam.Marginals(self._all_factors, values)
         return np.stack([np.asarray(marginals.marginalCovariance(X(i))) for i in range(self._n)])
 
     def error(self) -> float:

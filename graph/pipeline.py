@@ -427,7 +427,7 @@ class SlamPipeline:
         if not track.scan_count:
             s = Snapshot.empty(self._base2laser)
             return Snapshot(**{**s.__dict__, "version": self._version, "status": self.status()})
-        kf_poses = self._graph.poses()
+        kf_poses = self._graph.current_poses()   # a look changes nothing later
         covs = None
         if with_covariance:
             covs = self._graph.marginal_covariances()[track.scan_keyframe]

@@ -8,9 +8,12 @@ its own batch), and publishes an immutable
 never wait for the optimiser. It publishes after every batch, except while it
 is catching up on a backlog, when it publishes at most every
 ``PUBLISH_INTERVAL_S`` (a snapshot costs O(scans)). Once it has been idle for
-``SETTLE_AFTER_S``, or a flush asks, it publishes once more with marginal
-covariances ("settled"); the delay keeps marginals off the path of a robot
-streaming small batches.
+``SETTLE_AFTER_S`` it publishes once more with marginal covariances ("settled");
+the delay keeps marginals off the path of a robot streaming small batches. Neither
+publish changes the estimate: what the pipeline does with later scans does not
+depend on when anyone looked. A flush, or an idle of ``RELEASE_AFTER_S``, also
+*settles* the pipeline (``pipeline.settle``: loops left waiting land, the map is
+refined) before that publish -- the one step that depends on when it happens.
 
 A measurement the core refuses (a CairnError) is logged, counted and dropped, and the worker
 goes on; any other exception means the pipeline can go no further: the session's state is
@@ -148,6 +151,7 @@ class SessionWorker:
         self._replay_seq = accepted_seq   # the log stored before this worker started: replayed, not a backlog
         self._stopping = False
         self._settle_requested = False
+        self._settled_seq = 0            # the last batch processed when pipeline.settle ran
         self._processed_seq = 0   # worker thread only; may run ahead of _published.seq
         self._published_at = 0.0
         self._state = "starting"
@@ -190,14 +194,15 @@ class SessionWorker:
         """
         with self._cond:
             target = self._accepted_seq
-            if not self._published.settled or self._published.seq < target:
+            if not self._published.settled or self._settled_seq < target:
                 self._settle_requested = True
                 self._cond.notify_all()
 
             def done() -> bool:
                 pub = self._published
                 return (self._state in ("failed", "stopped") or
-                        (pub.seq >= target and (pub.settled or self._accepted_seq > pub.seq)))
+                        (pub.seq >= target and ((pub.settled and self._settled_seq >= target)
+                                                or self._accepted_seq > pub.seq)))
 
             self._cond.wait_for(done, timeout=timeout_s)
             pub = self._published
@@ -286,14 +291,20 @@ class SessionWorker:
             elif action == "publish":
                 with self._slots:
                     self._publish(pipeline, self._processed_seq, settled=False)
-            else:
+            elif action == "covariances":
+                with self._slots:
+                    self._publish(pipeline, self._processed_seq, settled=True)
+            else:   # settle: asked by a flush, or idle long enough
                 with self._cond:
                     self._settle_requested = False
                 with self._slots:
-                    settle = getattr(pipeline, "settle", None)   # map refinement, when configured
+                    settle = getattr(pipeline, "settle", None)   # loops waiting, map refinement
                     if settle is not None:
                         self._guard(settle)
                     self._publish(pipeline, self._processed_seq, settled=True)
+                with self._cond:
+                    self._settled_seq = self._processed_seq
+                    self._cond.notify_all()
             idle_since = time.monotonic()
 
     def _next_action(self, idle_since: float) -> str:
@@ -308,18 +319,26 @@ class SessionWorker:
                     return "process"
                 if self._processed_seq > self._published.seq:
                     return "publish"
+                if self._settle_requested:     # a flush waits
+                    if self._settled_seq < self._processed_seq:
+                        return "settle"
+                    if not self._published.settled:
+                        return "covariances"
+                    self._settle_requested = False
                 if self._published.settled:
                     release_s = idle_since + RELEASE_AFTER_S - time.monotonic()
                     if self._released:
                         self._cond.wait()
-                    elif release_s <= 0:
-                        return "release"
-                    else:
+                    elif release_s > 0:
                         self._cond.wait(release_s)
+                    elif self._settled_seq < self._processed_seq:
+                        return "settle"       # idle_since restarts: the release waits once more
+                    else:
+                        return "release"
                     continue
                 wait_s = idle_since + SETTLE_AFTER_S - time.monotonic()
-                if self._settle_requested or wait_s <= 0:
-                    return "settle"
+                if wait_s <= 0:
+                    return "covariances"
                 self._cond.wait(wait_s)
 
     def _process_some(self, pipeline) -> bool:

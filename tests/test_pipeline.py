@@ -154,6 +154,19 @@ def test_same_calls_give_identical_snapshots(run, ci_pipeline):
     assert_same_snapshot(ci_pipeline.snapshot(), again.snapshot())
 
 
+def test_looking_at_the_estimate_changes_nothing_later(run, ci_pipeline):
+    """Snapshots (with covariances, as an idle session publishes them) taken while keyframes wait for
+    iSAM2 leave the rest of the run as it was: a service's estimate does not depend on when anyone looked."""
+    looked = SlamPipeline(SessionConfig())
+    for i in range(len(run.scans)):
+        looked.add_odometry(float(run.stamps[i]), run.odom_poses[i])
+        looked.add_scan(run.scans[i])
+        if i % 7 == 3:
+            seen = looked.snapshot(with_covariance=i % 2 == 0)
+            assert seen.poses.shape == (i + 1 - looked.status()["scans_pending"], 3)
+    assert_same_snapshot(looked.snapshot(), ci_pipeline.snapshot())
+
+
 def test_the_background_thread_gives_the_same_map_as_the_session_thread(run, ci_pipeline):
     """Loop verification and half of refinement in the session's background thread land at fixed
     points: the same estimate, to the last digit, as with every job in the session thread."""

@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 
+from frontends.errors import FrontendError
 from graph.snapshot import Snapshot
 from server.manager import SessionManager
 from server.schemas import BatchIn
@@ -13,7 +14,7 @@ from server.store import SqliteStore
 
 
 class RecordingPipeline:
-    """Stand-in for SlamPipeline: records calls; the scan stamped 2.0 raises."""
+    """Stand-in for SlamPipeline: records calls; it refuses the scan stamped 2.0 (a CairnError)."""
 
     def __init__(self, config):
         self.calls = []
@@ -23,7 +24,7 @@ class RecordingPipeline:
 
     def add_scan(self, scan):
         if scan.stamp == 2.0:
-            raise RuntimeError("matcher exploded")
+            raise FrontendError("matcher refused the scan")
         self.calls.append(("scan", scan.stamp))
 
     def status(self):
@@ -70,13 +71,13 @@ def test_batches_reach_the_pipeline_in_order_odometry_first(manager):
     assert worker.status()["state"] == "idle"
 
 
-def test_a_pipeline_exception_is_counted_and_the_worker_goes_on(manager):
+def test_a_refused_scan_is_counted_and_the_worker_goes_on(manager):
     sid = manager.create("t", None).id
     manager.append(sid, batch("a", [1.0, 2.0, 3.0]))
     worker = manager.worker(sid)
     assert worker.flush(10.0)
     st = worker.status()
-    assert st["errors"] == 1 and "matcher exploded" in st["last_error"]
+    assert st["errors"] == 1 and "matcher refused the scan" in st["last_error"]
     assert st["scans_processed"] == 3
     assert worker.published.snapshot.stamps.tolist() == [1.0, 3.0]
     manager.append(sid, batch("b", [4.0]))
