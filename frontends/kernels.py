@@ -17,11 +17,14 @@ log = logging.getLogger(__name__)
 
 def load_kernels() -> float:
     """Run every compiled kernel once on a small synthetic scan; returns the seconds it took."""
-    from frontends.correlative import build_likelihood_grid, search
+    from frontends.correlative import build_likelihood_grid, coarse_grid, search
+    from frontends.fusion import covariance_intersection
     from frontends.icp import match
-    from frontends.lines import extract_segments
+    from frontends.lines import extract_segments, fit_line, line_covariance, normalise_line
     from frontends.point_grid import PointGrid
-    from frontends.submap import assemble_reference, orient_scan
+    from frontends.submap import assemble_reference, merged_reference, orient_scan
+    from graph.local_matching import inverse_psd
+    from graph.loop_outliers import fold_chain
 
     log.info("loading compiled kernels (the first start after an install compiles them, about a minute)")
     t0 = time.perf_counter()
@@ -35,8 +38,17 @@ def load_kernels() -> float:
     reference = assemble_reference(np.zeros((2, 3)), [scan, scan], 0.025)
     match(scan.points, reference, np.array([0.02, -0.01, 0.01]))
     PointGrid.build(points).query(points, 0.1)
-    search(scan.points, build_likelihood_grid(reference.points, 0.05, 0.05, 1.0), np.zeros(3), 0.2, 0.05)
+    grid = build_likelihood_grid(reference.points, 0.05, 0.05, 1.0)
+    search(scan.points, grid, np.zeros(3), 0.2, 0.05)
+    search(scan.points, grid, np.zeros(3), 0.2, 0.05, coarse=coarse_grid(grid, 4))
+    merged_reference(reference.points, reference.normals, reference.planar, 0.05)
     extract_segments(points, ranges, angles[1] - angles[0])
+    rho, alpha = fit_line(points[:20])
+    normalise_line(-rho, alpha)
+    line_covariance(points[:20], rho, alpha, 0.01)
+    cov = np.diag([0.01, 0.01, 0.001])
+    covariance_intersection(np.zeros(3), inverse_psd(cov), np.full(3, 0.01), inverse_psd(2 * cov))
+    fold_chain(np.tile([0.1, 0.0, 0.01], (3, 1)), np.stack([cov] * 3))
     seconds = time.perf_counter() - t0
     log.info("compiled kernels loaded", extra={"seconds": round(seconds, 3)})
     return seconds

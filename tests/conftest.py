@@ -23,6 +23,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """Compile the numba kernels into their on-disk cache before any test starts a server: the first
+    run after a fresh clone compiles for about a minute, here once, and every server loads them."""
+    from frontends.kernels import load_kernels
+    load_kernels()
+
+
 class LiveServer:
     """``python -m server`` running in a subprocess on one data dir and port.
 
