@@ -115,7 +115,7 @@ def run_drive(drive: Drive, seed: int = 0, level: str = "medium", window_s: floa
     """Stream the drive into a fresh pipeline; the cost of each ``window_s`` of it."""
     from graph.config import SessionConfig
     from graph.pipeline import SlamPipeline
-    from frontends.kernels import load_kernels
+    from graph.kernels import load_kernels
 
     plan = office_loops_floor()
     rng = np.random.default_rng(seed)

@@ -246,7 +246,7 @@ def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, An
     from graph.exports import write_tum_trajectory
     from graph.pipeline import SlamPipeline
 
-    from frontends.kernels import load_kernels
+    from graph.kernels import load_kernels
 
     wheels = OdometrySource(odometry_source) is OdometrySource.wheels
     config = with_wheel_geometry(config) if wheels else dict(config or {})

@@ -107,7 +107,7 @@ def replay_run(run: WorldRun, config: Mapping[str, Any] | None = None):
     """Feed the drive to a fresh pipeline, settle it; (pipeline, snapshot, line sightings, wall s)."""
     # Imported here: gtsam loads only for this command
     from clients.bench_slam import feed_log
-    from frontends.kernels import load_kernels
+    from graph.kernels import load_kernels
     from graph.pipeline import SlamPipeline
 
     cfg = session_config(run, config)

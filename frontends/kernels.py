@@ -16,15 +16,14 @@ log = logging.getLogger(__name__)
 
 
 def load_kernels() -> float:
-    """Run every compiled kernel once on a small synthetic scan; returns the seconds it took."""
+    """Run every compiled frontend kernel once on a small synthetic scan; returns the seconds it took
+    (``graph.kernels.load_kernels`` adds the graph's)."""
     from frontends.correlative import build_likelihood_grid, coarse_grid, search
     from frontends.fusion import covariance_intersection
     from frontends.icp import match
     from frontends.lines import extract_segments, fit_line, line_covariance, normalise_line
     from frontends.point_grid import PointGrid
     from frontends.submap import assemble_reference, merged_reference, orient_scan
-    from graph.local_matching import inverse_psd
-    from graph.loop_outliers import fold_chain
 
     log.info("loading compiled kernels (the first start after an install compiles them, about a minute)")
     t0 = time.perf_counter()
@@ -46,9 +45,8 @@ def load_kernels() -> float:
     rho, alpha = fit_line(points[:20])
     normalise_line(-rho, alpha)
     line_covariance(points[:20], rho, alpha, 0.01)
-    cov = np.diag([0.01, 0.01, 0.001])
-    covariance_intersection(np.zeros(3), inverse_psd(cov), np.full(3, 0.01), inverse_psd(2 * cov))
-    fold_chain(np.tile([0.1, 0.0, 0.01], (3, 1)), np.stack([cov] * 3))
+    info = np.diag([100.0, 100.0, 1000.0])
+    covariance_intersection(np.zeros(3), info, np.full(3, 0.01), 0.5 * info)
     seconds = time.perf_counter() - t0
     log.info("compiled kernels loaded", extra={"seconds": round(seconds, 3)})
     return seconds

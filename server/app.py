@@ -63,7 +63,7 @@ def create_app(settings: Settings | None = None, pipeline_factory: PipelineFacto
     async def lifespan(app: FastAPI):
         if pipeline_factory is default_pipeline:
             import graph.pipeline  # noqa: F401  -- load GTSAM now, not inside the first session's first batch
-            from frontends.kernels import load_kernels
+            from graph.kernels import load_kernels
             load_kernels()
         try:
             store = SqliteStore(settings.store_path, max_bytes=settings.max_store_bytes)

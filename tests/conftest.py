@@ -27,7 +27,7 @@ def free_port() -> int:
 def compiled_kernels():
     """Compile the numba kernels into their on-disk cache before any test starts a server: the first
     run after a fresh clone compiles for about a minute, here once, and every server loads them."""
-    from frontends.kernels import load_kernels
+    from graph.kernels import load_kernels
     load_kernels()
 
 

@@ -34,7 +34,8 @@ def test_settling_refines_the_map_when_asked(two_laps):
         results[enabled] = (before, rmse(pipeline, run), pipeline.status()["refinement"])
     off_before, off_after, off_status = results[False]
     on_before, on_after, on_status = results[True]
-    assert off_after == off_before and off_status["constraints"] == 0      # off: settling changes nothing
+    # off: settling only hands iSAM2 the last keyframes, which moves nothing that shows
+    assert off_after == pytest.approx(off_before, abs=1e-9) and off_status["constraints"] == 0
     assert on_before == pytest.approx(off_before)
     assert on_status["constraints"] > 10 and on_status["keyframes_refined"] > 0
     assert on_after < 0.9 * on_before, results          # here 0.043 -> 0.034 m
