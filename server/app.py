@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 from contextlib import asynccontextmanager
 
 import anyio
@@ -55,22 +56,44 @@ def _description(settings: Settings) -> str:
     )
 
 
+def _warmed(factory: PipelineFactory) -> PipelineFactory:
+    """``factory`` once GTSAM and the compiled kernels are loaded: a thread loads them at start-up
+    (a minute of compiling on the first start after an install, about a second later on), so
+    the service answers at once and no session's first scans wait for a compiler."""
+    loaded = threading.Event()
+
+    def load() -> None:
+        try:
+            import graph.pipeline  # noqa: F401  -- GTSAM
+            from graph.kernels import load_kernels
+            load_kernels()
+        except Exception:   # each kernel then compiles on its first call instead
+            log.exception("loading the compiled kernels failed")
+        finally:
+            loaded.set()
+
+    threading.Thread(target=load, name="cairn-kernels", daemon=True).start()
+
+    def when_loaded(config):
+        loaded.wait()
+        return factory(config)
+
+    return when_loaded
+
+
 def create_app(settings: Settings | None = None, pipeline_factory: PipelineFactory = default_pipeline) -> FastAPI:
     """Build the service on ``settings`` (default: ``get_settings()``, i.e. CAIRN_* variables)."""
     settings = settings or get_settings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        if pipeline_factory is default_pipeline:
-            import graph.pipeline  # noqa: F401  -- load GTSAM now, not inside the first session's first batch
-            from graph.kernels import load_kernels
-            load_kernels()
+        factory = _warmed(pipeline_factory) if pipeline_factory is default_pipeline else pipeline_factory
         try:
             store = SqliteStore(settings.store_path, max_bytes=settings.max_store_bytes)
         except StoreError as exc:   # a damaged store: stop here rather than start without its sessions
             log.critical("refusing to start: %s", exc)
             raise
-        manager = SessionManager(store, pipeline_factory, max_sessions_per_key=settings.max_sessions_per_key,
+        manager = SessionManager(store, factory, max_sessions_per_key=settings.max_sessions_per_key,
                                  max_sessions=settings.max_sessions, max_pending_batches=settings.max_pending_batches,
                                  metrics=app.state.metrics, compute_slots=settings.compute_concurrency)
         manager.start()

@@ -137,3 +137,14 @@ def live_server(tmp_path):
         yield server
     finally:
         server.stop()
+
+
+@pytest.fixture(scope="module")
+def module_server(tmp_path_factory):
+    """One real server for a module's tests that neither stop nor restart it (each makes its own sessions)."""
+    server = LiveServer(tmp_path_factory.mktemp("server") / "cairn-data")
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()

@@ -116,8 +116,8 @@ def test_api_key_is_sent_as_bearer_token():
 
 # -- the real server -----------------------------------------------------------
 
-def test_session_lifecycle_and_batch(live_server):
-    with CairnClient(live_server.url) as client:
+def test_session_lifecycle_and_batch(module_server):
+    with CairnClient(module_server.url) as client:
         session = client.create_session("client-test", {})
         sid = session["id"]
         assert session["name"] == "client-test"
@@ -149,8 +149,8 @@ def test_session_lifecycle_and_batch(live_server):
         assert err.value.status == 404
 
 
-def test_bad_batch_names_the_field(live_server):
-    with CairnClient(live_server.url) as client:
+def test_bad_batch_names_the_field(module_server):
+    with CairnClient(module_server.url) as client:
         sid = client.create_session("bad-batch")["id"]
         bad = scan(1.0)
         bad["ranges"][7] = -1.0
@@ -163,8 +163,8 @@ def test_bad_batch_names_the_field(live_server):
         assert client.get_session(sid)["status"]["scans_accepted"] == 0
 
 
-def test_unknown_session_is_a_404_problem(live_server):
-    with CairnClient(live_server.url) as client, pytest.raises(ClientError) as err:
+def test_unknown_session_is_a_404_problem(module_server):
+    with CairnClient(module_server.url) as client, pytest.raises(ClientError) as err:
         client.post_batch("no-such-session", "b-000000", odometry=[odometry(1.0)], scans=[])
     assert err.value.status == 404
     assert {"type", "title", "status", "detail"} <= set(err.value.problem)

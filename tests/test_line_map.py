@@ -99,8 +99,8 @@ def test_empty_map_gives_empty_collection():
 # -- over HTTP ------------------------------------------------------------------
 
 @pytest.fixture
-def room_session(live_server, room_run):
-    with live_server.client() as http:
+def room_session(module_server, room_run):
+    with module_server.client() as http:
         sid = http.post("/v1/sessions", json={"name": "lines"}).json()["id"]
         for batch in sim_batches(room_run, per_batch=50):
             assert http.post(f"/v1/sessions/{sid}/batches", json=batch).status_code == 202
@@ -135,8 +135,8 @@ def test_unknown_overlay_is_422_naming_the_field(room_session):
     assert "overlay" in [e["field"] for e in resp.json()["errors"]]
 
 
-def test_lines_of_unknown_session_is_404(live_server):
-    with live_server.client() as http:
+def test_lines_of_unknown_session_is_404(module_server):
+    with module_server.client() as http:
         resp = http.get("/v1/sessions/doesnotexist/lines")
     assert resp.status_code == 404 and resp.json()["type"] == "/problems/unknown-session"
 

@@ -19,10 +19,10 @@ def upload(client, pgm: bytes, yaml: str):
     return client.post("/v1/maps", json={"name": "floor", "pgm_base64": base64.b64encode(pgm).decode(), "yaml": yaml})
 
 
-def test_upload_then_localise_a_drive_end_to_end(live_server):
+def test_upload_then_localise_a_drive_end_to_end(module_server):
     run = sim_run(60, seed=4, noise="high")
     pgm, yaml = floor_map_files(l_shaped_floor().walls)
-    with live_server.client() as c:
+    with module_server.client() as c:
         r = upload(c, pgm, yaml)
         assert r.status_code == 201, r.text
         map_id = r.json()["id"]
@@ -57,9 +57,9 @@ def test_upload_then_localise_a_drive_end_to_end(live_server):
         assert c.get(f"/v1/maps/{r.json()['config']['localisation']['map_id']}").json()["source"] == f"session:{sid}"
 
 
-def test_malformed_uploads_are_refused_naming_the_problem(live_server):
+def test_malformed_uploads_are_refused_naming_the_problem(module_server):
     pgm, yaml = floor_map_files(l_shaped_floor().walls)
-    with live_server.client() as c:
+    with module_server.client() as c:
         bad_header = upload(c, b"P7\n10 10\n255\n" + bytes(100), yaml)
         no_resolution = upload(c, pgm, "\n".join(line for line in yaml.splitlines() if "resolution" not in line))
         short_body = upload(c, pgm[: len(pgm) // 2], yaml)

@@ -29,7 +29,7 @@ def _config(run, **extra) -> dict:
     return {"spots": {**RIG, "walls": run.plan.walls.tolist()}, "loop_closure": {"enabled": False}, **extra}
 
 
-def test_spots_pull_the_trajectory_onto_the_known_walls(live_server, room_run):
+def test_spots_pull_the_trajectory_onto_the_known_walls(module_server, room_run):
     run = room_run
     rig = SpotConfig(**_config(run)["spots"]).rig()
     rng = np.random.default_rng(3)
@@ -38,7 +38,7 @@ def test_spots_pull_the_trajectory_onto_the_known_walls(live_server, room_run):
               for s in simulate_spots(run.plan.walls, pose, float(t), rig, rng)]
              for pose, t in zip(run.true_poses, run.stamps)]
     errors = {}
-    with CairnClient(live_server.url, timeout=60.0) as client:
+    with CairnClient(module_server.url, timeout=60.0) as client:
         for name, with_spots in (("odometry", False), ("spots", True)):
             # odometry-only fusion: any gain over the odometry comes from the spots
             sid = client.create_session(name, _config(run, fusion="odometry"))["id"]
@@ -67,8 +67,8 @@ def test_spots_pull_the_trajectory_onto_the_known_walls(live_server, room_run):
     ({"laser_id": "left", "u": 100.0, "v": 100.0, "range": -2.0}, "spots[0].range"),
     ({"laser_id": "nope", "u": 100.0, "v": 100.0, "range": 2.0}, "spots[0].laser_id"),
 ])
-def test_a_bad_spot_is_refused_naming_the_field(live_server, room_run, spot, field):
-    with CairnClient(live_server.url, timeout=30.0) as client:
+def test_a_bad_spot_is_refused_naming_the_field(module_server, room_run, spot, field):
+    with CairnClient(module_server.url, timeout=30.0) as client:
         sid = client.create_session("bad-spots", _config(room_run))["id"]
         with pytest.raises(ClientError) as err:
             client.post_batch(sid, "b0", spots=[{"stamp": 1.0, **spot}])
@@ -76,10 +76,10 @@ def test_a_bad_spot_is_refused_naming_the_field(live_server, room_run, spot, fie
         assert client.get_session(sid)["status"]["batches_accepted"] == 0
 
 
-def test_a_bad_camera_is_refused_at_session_creation(live_server):
+def test_a_bad_camera_is_refused_at_session_creation(module_server):
     bad = {"spots": {"cameras": {"camera": {"width_px": 640, "height_px": 480, "fx_px": 500.0, "fy_px": 500.0,
                                             "cx_px": 900.0, "cy_px": 240.0}}}}
-    with CairnClient(live_server.url, timeout=30.0) as client:
+    with CairnClient(module_server.url, timeout=30.0) as client:
         with pytest.raises(ClientError) as err:
             client.create_session("bad-camera", bad)
     assert err.value.status == 422

@@ -30,13 +30,13 @@ def rms(e) -> float:
     return float(np.sqrt(np.mean(np.square(e))))
 
 
-def test_wheels_and_imu_replay_matches_the_poses_replay(live_server):
+def test_wheels_and_imu_replay_matches_the_poses_replay(module_server):
     run = simulate_run(l_shaped_floor(), 200, np.random.default_rng(0), "medium", scan_period_s=0.5, n_beams=180)
     carmen = CarmenLog(scans=[CarmenScan(stamp=float(t), ranges=scan.ranges, odom=odom, reference=true)
                               for t, scan, odom, true in zip(run.stamps, run.scans, run.odom_poses, run.true_poses)],
                        max_range_m=run.scans[0].range_max, range_min_m=run.scans[0].range_min)
     estimates = {}
-    with CairnClient(live_server.url, timeout=120.0) as client:
+    with CairnClient(module_server.url, timeout=120.0) as client:
         for source in OdometrySource:
             result = replay_log(client, carmen, f"sim-{source.value}", config={"wheels": WHEELS},
                                 batch_size=20, progress=False, odometry_source=source)
@@ -64,8 +64,8 @@ def test_wheels_and_imu_replay_matches_the_poses_replay(live_server):
 # -- bad input ---------------------------------------------------------------------
 
 @pytest.fixture
-def http(live_server):
-    with live_server.client() as c:
+def http(module_server):
+    with module_server.client() as c:
         yield c
 
 
