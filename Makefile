@@ -1,4 +1,4 @@
-# Two commands for a fresh machine:  `make run`  and  `make test`.
+# A fresh machine:  `make setup`, `make run`;  `make test` (everything, as CI), `make test-fast` (under a minute).
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -6,7 +6,7 @@ HOST   ?= 127.0.0.1
 PORT   ?= 8000
 DATA   ?= ./cairn-data
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test test-fast clean
 
 $(BIN)/cairn: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,9 @@ run: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not slow"
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -14,14 +14,11 @@ RUN useradd --system --uid 10001 --user-group --no-create-home --home-dir /nonex
     && mkdir -p /data \
     && chown cairn:cairn /data
 
-# The distribution: metadata first, then the four packages (tests and docs stay out);
+# The distribution: metadata first, then the cairn package (tests and docs stay out);
 # GTSAM, numpy and scipy come as manylinux wheels, so no compiler is needed
 WORKDIR /src
 COPY pyproject.toml README.md ./
-COPY frontends/ frontends/
-COPY graph/ graph/
-COPY server/ server/
-COPY clients/ clients/
+COPY cairn/ cairn/
 RUN pip install --no-cache-dir . \
     && rm -rf /src
 

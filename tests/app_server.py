@@ -1,6 +1,6 @@
 """The service in this process: a real uvicorn on loopback and a real SQLite file, with a pipeline the test paces.
 
-``AppServer`` runs ``server.app.create_app`` under uvicorn in a thread, so a test can hold
+``AppServer`` runs ``cairn.server.app.create_app`` under uvicorn in a thread, so a test can hold
 a session's worker where it likes (``GatedPipeline``) and see what clients see meanwhile:
 backlogs, flush timeouts, deletions in progress. Everything but the SLAM core is the real service.
 """
@@ -14,9 +14,9 @@ import httpx
 import uvicorn
 from conftest import free_port
 
-from graph.snapshot import Snapshot
-from server.app import create_app
-from server.settings import Settings
+from cairn.graph.snapshot import Snapshot
+from cairn.server.app import create_app
+from cairn.server.settings import Settings
 
 
 class GatedPipeline:
@@ -51,7 +51,7 @@ class GatedPipeline:
 class AppServer:
     """``with AppServer(data_dir, gate, max_pending_batches=2) as server: server.client() ...``
 
-    Settings beyond ``data_dir`` and ``port`` are passed to :class:`server.settings.Settings`;
+    Settings beyond ``data_dir`` and ``port`` are passed to :class:`cairn.server.settings.Settings`;
     ``pipeline_factory`` (config -> pipeline) replaces the gated one.
     """
 

@@ -12,7 +12,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from graph.line_factors import landmark_pose, line_error, landmark_line, pose_line_factor
+from cairn.graph.line_factors import landmark_pose, line_error, landmark_line, pose_line_factor
 
 N = 20000
 

@@ -4,7 +4,7 @@
 
 Two workloads at 0.05 m: "uniform" ranges drawn in [0.5, 30] m (mean 15 m, a
 worst case far longer than indoor beams), and a simulated building from
-clients.sim (real indoor range statistics).
+cairn.bench.sim (real indoor range statistics).
 """
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from graph.config import MapConfig  # noqa: E402
-from graph.occupancy import build_occupancy_grid  # noqa: E402
+from cairn.graph.config import MapConfig  # noqa: E402
+from cairn.graph.occupancy import build_occupancy_grid  # noqa: E402
 
 
 def uniform_workload(n_scans: int, n_beams: int, rng: np.random.Generator):
@@ -34,8 +34,8 @@ def uniform_workload(n_scans: int, n_beams: int, rng: np.random.Generator):
 
 
 def sim_workload(n_scans: int, n_beams: int, rng: np.random.Generator):
-    from clients.sim import rooms_floorplan, simulate_run
-    from frontends.pose2d import compose
+    from cairn.bench.sim import rooms_floorplan, simulate_run
+    from cairn.frontends.pose2d import compose
     run = simulate_run(rooms_floorplan(rng), n_scans, rng, "none", n_beams=n_beams)
     laser = compose(run.true_poses, np.broadcast_to(run.base2laser, run.true_poses.shape))
     return laser, [s.points() for s in run.scans]

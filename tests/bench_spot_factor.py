@@ -12,9 +12,9 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from clients.bench_spots import ROOM_WALLS, SIGMA_PX, SIGMA_RANGE_M, first_wall, seed_rig
-from frontends.spots import SpotMeasurement, measure, triangulate, wall_lines
-from graph.spot_factors import FactorTimer, spot_factor, spot_noise, spot_on_line_factor, spot_on_wall_factor, spot_wall_noise
+from cairn.bench.spots import ROOM_WALLS, SIGMA_PX, SIGMA_RANGE_M, first_wall, seed_rig
+from cairn.frontends.spots import SpotMeasurement, measure, triangulate, wall_lines
+from cairn.graph.spot_factors import FactorTimer, spot_factor, spot_noise, spot_on_line_factor, spot_on_wall_factor, spot_wall_noise
 
 N = 20000
 

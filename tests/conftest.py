@@ -23,16 +23,33 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+# What makes a module slow: a real server, a child process, a whole drive through the pipeline
+_SLOW_SIGNS = ("LiveServer(", "AppServer(", "subprocess", "simulate_run(", "simulate_drive(", "read_carmen_log(")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark every test of a module that starts servers, child processes or whole drives ``slow``:
+    ``make test-fast`` (``-m "not slow"``) runs the rest, ``make test`` everything."""
+    verdict: dict[Path, bool] = {}
+    for item in items:
+        path = Path(item.fspath)
+        if path not in verdict:
+            text = path.read_text()
+            verdict[path] = any(sign in text for sign in _SLOW_SIGNS)
+        if verdict[path]:
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels():
     """Compile the numba kernels into their on-disk cache before any test starts a server: the first
     run after a fresh clone compiles for about a minute, here once, and every server loads them."""
-    from graph.kernels import load_kernels
+    from cairn.graph.kernels import load_kernels
     load_kernels()
 
 
 class LiveServer:
-    """``python -m server`` running in a subprocess on one data dir and port.
+    """``python -m cairn.server`` running in a subprocess on one data dir and port.
 
     ``url``       base URL, e.g. ``http://127.0.0.1:43127``
     ``data_dir``  the server's --data-dir (a pytest tmp_path)
@@ -51,13 +68,13 @@ class LiveServer:
     # -- lifecycle -----------------------------------------------------------
     def start(self) -> None:
         if self.running:
-            raise RuntimeError("server already running")
+            raise RuntimeError("cairn.server already running")
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
         env.update(self._env)
         log = open(self._log_path, "ab")
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "server", "--host", "127.0.0.1", "--port", str(self.port),
+            [sys.executable, "-m", "cairn.server", "--host", "127.0.0.1", "--port", str(self.port),
              "--data-dir", str(self.data_dir)],
             cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
         )
@@ -68,7 +85,7 @@ class LiveServer:
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
         while time.monotonic() < deadline:
             if self._proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self._proc.returncode}:\n{self.log()}")
+                raise RuntimeError(f"cairn.server exited with {self._proc.returncode}:\n{self.log()}")
             try:
                 if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
                     return
@@ -76,7 +93,7 @@ class LiveServer:
                 pass
             time.sleep(0.1)
         self.stop()
-        raise RuntimeError(f"server not healthy after {STARTUP_TIMEOUT_S} s:\n{self.log()}")
+        raise RuntimeError(f"cairn.server not healthy after {STARTUP_TIMEOUT_S} s:\n{self.log()}")
 
     @property
     def running(self) -> bool:
@@ -121,6 +138,14 @@ class LiveServer:
             return self._log_path.read_text(errors="replace")
         except OSError:
             return ""
+
+    def wait_for_kernels(self, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
+        """Until /healthz says the compiled kernels are loaded: a session's first batches then meet
+        no start-up wait (tests that time what a session publishes as batches arrive)."""
+        deadline = time.monotonic() + timeout_s
+        while httpx.get(f"{self.url}/healthz", timeout=5.0).json()["kernels"] != "ready":
+            assert time.monotonic() < deadline, "kernels still loading"
+            time.sleep(0.1)
 
     def client(self, **kwargs) -> httpx.Client:
         """An httpx client with base_url set to this server."""

@@ -5,9 +5,9 @@ import math
 
 import numpy as np
 
-from clients.sim import simulate_scan
-from graph.occupancy import OccupancyGrid
-from graph.render import render_map_yaml, render_pgm
+from cairn.bench.sim import simulate_scan
+from cairn.graph.occupancy import OccupancyGrid
+from cairn.graph.render import render_map_yaml, render_pgm
 
 RESOLUTION_M = 0.05
 

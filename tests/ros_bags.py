@@ -1,4 +1,4 @@
-"""Real ROS bags written with ``rosbags``' writers from a simulated drive (clients.sim), for the tests.
+"""Real ROS bags written with ``rosbags``' writers from a simulated drive (cairn.bench.sim), for the tests.
 
 ``write_bag(path, run, storage)`` records what a ROS robot would: ``/scan``
 (sensor_msgs/LaserScan, no return as +Inf per REP 117), ``/odom`` (nav_msgs/Odometry)
@@ -19,7 +19,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from clients.sim import SimRun
+from cairn.bench.sim import SimRun
 
 STORAGES = ("ros1", "sqlite3", "mcap", "plain-mcap")
 IMU_PER_SCAN = 4

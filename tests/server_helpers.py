@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from clients.sim import SimRun, l_shaped_floor, simulate_run
+from cairn.bench.sim import SimRun, l_shaped_floor, simulate_run
 
 
 def sim_run(n_scans: int = 60, seed: int = 0, noise: str = "low") -> SimRun:

@@ -16,14 +16,14 @@ from conftest import LiveServer
 from localisation_helpers import floor_map_files
 from server_helpers import scan_json, sim_batches, sim_run
 
-from clients.client import CairnClient, ClientError
-from clients.sim import l_shaped_floor
-from server.errors import SessionBacklogged
-from server.limits import BodySizeLimit
-from server.manager import SessionManager
-from server.schemas import BatchIn
-from server.settings import Settings, hash_api_key
-from server.store import SqliteStore
+from cairn.clients.client import CairnClient, ClientError
+from cairn.bench.sim import l_shaped_floor
+from cairn.server.errors import SessionBacklogged
+from cairn.server.limits import BodySizeLimit
+from cairn.server.manager import SessionManager
+from cairn.server.schemas import BatchIn
+from cairn.server.settings import Settings, hash_api_key
+from cairn.server.store import SqliteStore
 
 KEY_A = "key-a-0123456789abcdef"
 KEY_B = "key-b-fedcba9876543210"
@@ -204,7 +204,7 @@ class _BlockingPipeline:
         pass
 
     def snapshot(self, with_covariance=False):
-        from graph.snapshot import Snapshot
+        from cairn.graph.snapshot import Snapshot
 
         return Snapshot.empty((0.0, 0.0, 0.0))
 

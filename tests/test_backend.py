@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from frontends.pose2d import between, compose
-from graph.backend import PoseGraph, gauss_newton
-from graph.errors import GraphError
+from cairn.frontends.pose2d import between, compose
+from cairn.graph.backend import PoseGraph, gauss_newton
+from cairn.graph.errors import GraphError
 
 SIGMAS = np.array([0.05, 0.05, np.radians(2.0)])   # x m, y m, theta rad per step
 STEP_INFO = np.diag(1.0 / SIGMAS ** 2)

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from clients.cli import main
+from cairn.clients.cli import main
 
 
 def test_cairn_bench_corridors_prints_a_row_per_run_and_ends_with_a_json_line(capsys):

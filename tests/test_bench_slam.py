@@ -13,15 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.bench_slam import (PERTURBATION, BenchCase, consistency_rows, evaluate_scorer, floor_rows,
+from cairn.bench.slam import (PERTURBATION, BenchCase, consistency_rows, evaluate_scorer, floor_rows,
                                 format_consistency_rows, format_floor_rows, format_sensitivity, format_summary, load_log,
                                 make_noisy_case, perturbed, referee_scorer, replay_in_process, report_dict, run_bench,
                                 sensitivity, summarise, table_header, table_row)
-from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
-from clients.cli import main
-from clients.consistency import trajectory_consistency
-from clients.sim import l_shaped_floor, simulate_run
-from graph.exports import read_tum_trajectory, write_tum_trajectory
+from cairn.clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
+from cairn.clients.cli import main
+from cairn.clients.consistency import trajectory_consistency
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.graph.exports import read_tum_trajectory, write_tum_trajectory
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"
@@ -46,7 +46,7 @@ def test_runner_table_and_json_on_simulated_runs(tmp_path):
     cases, odometry = zip(*(sim_case(tmp_path, seed) for seed in (1, 2)))
     rows = []
     results = run_bench(cases, tmp_path / "out", evaluate_scorer, on_result=lambda r: rows.append(table_row(r)))
-    report = report_dict(results, {"scorer": "clients.evaluate"})
+    report = report_dict(results, {"scorer": "cairn.clients.evaluate"})
     text = "\n".join([table_header(), *rows, format_summary(report["summary"]), json.dumps(report)])
     print(text)
 

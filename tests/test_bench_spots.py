@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from clients.bench_spots import (INITIAL_X0, METHODS, Q, TRUE_X0, bench_spots, run_filter, run_graph, seed_rig,
+from cairn.bench.spots import (INITIAL_X0, METHODS, Q, TRUE_X0, bench_spots, run_filter, run_graph, seed_rig,
                                  simulate_run, triangulated)
-from clients.cli import main
+from cairn.clients.cli import main
 
 
 def test_cairn_bench_spots_prints_a_table_a_plot_and_ends_with_a_json_line(capsys, tmp_path):

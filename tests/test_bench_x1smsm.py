@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.bench_x1smsm import (METHODS, bench_on_environments, environment_from_scan, headline,
+from cairn.bench.x1smsm import (METHODS, bench_on_environments, environment_from_scan, headline,
                                   inside_polygon, sample_free_pose)
-from clients.carmen import CarmenScan
-from clients.cli import main
-from clients.sim import l_shaped_floor, simulate_scan
+from cairn.clients.carmen import CarmenScan
+from cairn.clients.cli import main
+from cairn.bench.sim import l_shaped_floor, simulate_scan
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"

@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontends.calibration import CalibrationLimits, OdometryCalibrator
-from frontends.pose2d import wrap_angle
+from cairn.frontends.calibration import CalibrationLimits, OdometryCalibrator
+from cairn.frontends.pose2d import wrap_angle
 
-# Systematic wheel error of the synthetic robot (UMBmark's classes), as clients.sim's "medium" drift:
+# Systematic wheel error of the synthetic robot (UMBmark's classes), as cairn.bench.sim's "medium" drift:
 # odometry reads distances 2 % long, turns 2 % short, and adds heading drift per metre driven.
 SCALE_TRANS = 0.02
 SCALE_ROT = -0.02

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.carmen import CarmenFormatError, CarmenLog, CarmenScan, read_carmen_log, write_carmen_log
-from frontends.errors import CairnError
+from cairn.clients.carmen import CarmenFormatError, CarmenLog, CarmenScan, read_carmen_log, write_carmen_log
+from cairn.frontends.errors import CairnError
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 INTEL_LOG = SHARED / "data" / "carmen" / "intel-corrected.log.gz"

@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from clients.cli import UsageError, build_parser, default_session_name, main, parse_config
+from cairn.clients.cli import UsageError, build_parser, default_session_name, main, parse_config
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,9 +53,19 @@ def test_replay_flags_parse():
         build_parser().parse_args(["replay", "in.log", "--url", "http://h:1", "--batch-size", "0"])
 
 
-def test_importing_the_cli_does_not_import_the_server():
-    code = ("import sys, clients.cli; "
-            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('server', 'fastapi', 'uvicorn', 'gtsam')); "
+def test_replay_and_export_find_the_local_service_or_cairn_url(monkeypatch):
+    monkeypatch.delenv("CAIRN_URL", raising=False)
+    assert build_parser().parse_args(["replay", "in.log"]).url == "http://127.0.0.1:8000"
+    monkeypatch.setenv("CAIRN_URL", "http://robot-gw:9000")
+    assert build_parser().parse_args(["replay", "in.log"]).url == "http://robot-gw:9000"
+    assert build_parser().parse_args(["export", "lab", "--tum", "t.tum"]).url == "http://robot-gw:9000"
+
+
+@pytest.mark.parametrize("module", ["cairn.clients.client", "cairn.clients.cli"])
+def test_importing_the_client_or_the_cli_loads_no_server_and_no_gtsam(module):
+    code = (f"import sys, {module}; "
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('fastapi', 'uvicorn', 'gtsam') "
+            "or m.startswith('cairn.server')); "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, env=repo_env(), check=True)
 
@@ -65,7 +75,7 @@ def test_cairn_serve_answers_healthz(tmp_path):
 
     port = free_port()
     # the port comes from CAIRN_PORT, the data dir from the flag
-    proc = subprocess.Popen([sys.executable, "-m", "clients.cli", "serve", "--data-dir", str(tmp_path / "data")],
+    proc = subprocess.Popen([sys.executable, "-m", "cairn.clients.cli", "serve", "--data-dir", str(tmp_path / "data")],
                             cwd=REPO_ROOT, env=repo_env(CAIRN_PORT=str(port)),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

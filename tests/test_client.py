@@ -7,8 +7,8 @@ import threading
 import httpx
 import pytest
 
-from clients.client import CairnClient, ClientError, FlushTimedOut, ServerUnavailable
-from frontends.errors import CairnError
+from cairn.clients.client import CairnClient, ClientError, FlushTimedOut, ServerUnavailable
+from cairn.frontends.errors import CairnError
 
 
 def scan(stamp: float, beams: int = 90, range_m: float = 2.0) -> dict:

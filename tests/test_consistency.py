@@ -6,12 +6,12 @@ import json
 import numpy as np
 import pytest
 
-from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
-from clients.cli import main
-from clients.consistency import ConsistencyError, map_consistency, trajectory_consistency
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import compose
-from graph.exports import write_tum_trajectory
+from cairn.clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
+from cairn.clients.cli import main
+from cairn.clients.consistency import ConsistencyError, map_consistency, trajectory_consistency
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import compose
+from cairn.graph.exports import write_tum_trajectory
 
 
 @pytest.fixture(scope="module")

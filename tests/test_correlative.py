@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontends.correlative import build_likelihood_grid, search
-from frontends.pose2d import wrap_angle
+from cairn.frontends.correlative import build_likelihood_grid, search
+from cairn.frontends.pose2d import wrap_angle
 from worlds import ROOM_LASER, ROOM_WALLS, scan_pair, scan_points
 
 RESOLUTION_M = 0.05

@@ -1,6 +1,6 @@
 """Crash consistency: SIGKILL the real server at random moments of a replay, restart it, and lose nothing.
 
-A simulated drive is replayed twice through ``clients.replay.replay_log`` into one
+A simulated drive is replayed twice through ``cairn.clients.replay.replay_log`` into one
 server on loopback with a real data dir: once undisturbed (the reference), once
 while a chaos transport SIGKILLs the server at six moments drawn from a seeded
 rng and restarts it on the same data dir. A batch-POST kill is one of three kinds:
@@ -27,9 +27,9 @@ import pytest
 from conftest import LiveServer
 from server_helpers import sim_run
 
-from clients.carmen import CarmenLog, CarmenScan
-from clients.client import CairnClient
-from clients.replay import replay_log
+from cairn.clients.carmen import CarmenLog, CarmenScan
+from cairn.clients.client import CairnClient
+from cairn.clients.replay import replay_log
 
 N_SCANS = 120
 PER_BATCH = 4

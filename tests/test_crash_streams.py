@@ -16,10 +16,10 @@ from server_helpers import odometry_json, scan_json, sim_run
 from test_crash_consistency import ChaosTransport, as_carmen, poses
 from test_spot_pipeline import RIG
 
-from clients.client import CairnClient
-from clients.replay import replay_log
-from clients.sim import simulate_run, simulate_spots, square_room
-from graph.config import SpotConfig
+from cairn.clients.client import CairnClient
+from cairn.clients.replay import replay_log
+from cairn.bench.sim import simulate_run, simulate_spots, square_room
+from cairn.graph.config import SpotConfig
 
 N_SCANS = 60
 PER_BATCH = 4

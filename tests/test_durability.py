@@ -142,7 +142,7 @@ def test_a_damaged_store_stops_the_start_with_a_clear_message(tmp_path, damage):
                       "page": data[:page] + bytes(4096) + data[page + 4096:]}[damage])
     damaged = path.read_bytes()
     try:
-        with pytest.raises(RuntimeError, match="server exited") as failed:
+        with pytest.raises(RuntimeError, match="cairn.server exited") as failed:
             server.start()
     finally:
         server.stop()   # if it started after all

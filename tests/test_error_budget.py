@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from clients.bench_slam import BenchError, evaluate_scorer, run_bench
-from clients.error_budget import BudgetError, error_budget, format_budget
-from frontends.pose2d import between, compose
-from graph.snapshot import Edge, Snapshot
+from cairn.bench.slam import BenchError, evaluate_scorer, run_bench
+from cairn.bench.error_budget import BudgetError, error_budget, format_budget
+from cairn.frontends.pose2d import between, compose
+from cairn.graph.snapshot import Edge, Snapshot
 from test_bench_slam import sim_case
 
 INFO = np.diag([1 / 0.03 ** 2, 1 / 0.03 ** 2, 1 / 0.01 ** 2])

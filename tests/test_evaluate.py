@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.cli import main
-from clients.evaluate import (Alignment, EvaluationError, associate, evaluate_trajectory,
+from cairn.clients.cli import main
+from cairn.clients.evaluate import (Alignment, EvaluationError, associate, evaluate_trajectory,
                               ks_two_sample, relative_errors)
-from frontends.pose2d import compose, wrap_angle
-from graph.exports import write_tum_trajectory
+from cairn.frontends.pose2d import compose, wrap_angle
+from cairn.graph.exports import write_tum_trajectory
 
 SCORE_PY = Path(__file__).resolve().parents[2] / "shared" / "bench" / "score.py"
 
@@ -216,7 +216,7 @@ def test_plot_is_a_png(tmp_path, capsys):
 
 def test_matplotlib_is_imported_only_for_a_plot(tmp_path):
     ref, good, _ = write_case(tmp_path)
-    code = ("import sys; from clients.cli import main; "
+    code = ("import sys; from cairn.clients.cli import main; "
             f"assert main(['evaluate', {str(ref)!r}, {str(good)!r}]) == 0; "
             "assert 'matplotlib' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], check=True,

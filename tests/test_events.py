@@ -35,6 +35,7 @@ def events(response: httpx.Response):
 
 
 def test_events_follow_batches_and_end_with_the_session(live_server):
+    live_server.wait_for_kernels()
     with live_server.client() as c:
         sid = c.post("/v1/sessions", json={"name": "events"}).json()["id"]
         batches = sim_batches(sim_run(40, seed=2), per_batch=10)

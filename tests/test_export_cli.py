@@ -11,12 +11,12 @@ from conftest import LiveServer
 from gtsam.symbol_shorthand import X
 from PIL import Image
 
-from clients.carmen import CarmenLog, CarmenScan
-from clients.cli import main as cairn
-from clients.client import CairnClient
-from clients.replay import replay_log
-from clients.sim import l_shaped_floor, simulate_run
-from graph.exports import read_g2o, read_tum_trajectory
+from cairn.clients.carmen import CarmenLog, CarmenScan
+from cairn.clients.cli import main as cairn
+from cairn.clients.client import CairnClient
+from cairn.clients.replay import replay_log
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.graph.exports import read_g2o, read_tum_trajectory
 
 PRIOR_SIGMAS = np.array([1e-6, 1e-6, 1e-8])   # FIX 0: the gauge
 

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graph.exports import (ExportFormatError, read_g2o, read_toro_graph, read_tum_trajectory, write_g2o,
+from cairn.graph.exports import (ExportFormatError, read_g2o, read_toro_graph, read_tum_trajectory, write_g2o,
                            write_toro_graph, write_tum_trajectory)
-from graph.snapshot import Edge
+from cairn.graph.snapshot import Edge
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 INTEL_GRAPH = SHARED / "data" / "posegraph" / "intel.graph"

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontends.fusion import CiCriterion, covariance_intersection
-from frontends.pose2d import wrap_angle
+from cairn.frontends.fusion import CiCriterion, covariance_intersection
+from cairn.frontends.pose2d import wrap_angle
 
 
 def random_information(rng: np.random.Generator) -> np.ndarray:

@@ -25,8 +25,8 @@ from schemathesis.specs.openapi.checks import (
 )
 from server_helpers import sim_batches, sim_run
 
-from server.app import create_app
-from server.settings import Settings
+from cairn.server.app import create_app
+from cairn.server.settings import Settings
 
 EXAMPLES = 40
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontends.errors import DegenerateMatch
-from frontends.icp import (IcpMetric, IcpParams, build_reference, match, recover_from_local_minimum,
+from cairn.frontends.errors import DegenerateMatch
+from cairn.frontends.icp import (IcpMetric, IcpParams, build_reference, match, recover_from_local_minimum,
                            reference_from_oriented)
-from frontends.pose2d import wrap_angle
-from frontends.scan import scan_normals
+from cairn.frontends.pose2d import wrap_angle
+from cairn.frontends.scan import scan_normals
 from worlds import (CORRIDOR_LASER, CORRIDOR_WALLS, DEFAULT_INCREMENT_RAD, FULL_CIRCLE, ROOM_LASER,
                     ROOM_WALLS, SINGLE_WALL, scan_pair, scan_points)
 
@@ -154,7 +154,7 @@ def test_recovery_leaves_a_good_match_alone():
 def test_directions_held_by_few_pairs_lose_information():
     """A corridor whose length is pinned by four pairs (a door frame) keeps its cross-corridor
     information but trusts its along-corridor fit only in proportion to that support."""
-    from frontends.icp import _limit_by_support
+    from cairn.frontends.icp import _limit_by_support
     rng = np.random.default_rng(0)
     walls = np.column_stack([np.zeros(200), np.ones(200)])          # normals across the corridor (y)
     frames = np.column_stack([np.ones(4), np.zeros(4)])             # four pairs along it (x)

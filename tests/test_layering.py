@@ -1,4 +1,5 @@
-"""Dependencies point one way: frontends <- graph <- server, clients beside server (STYLE rule 1)."""
+"""Dependencies point one way: frontends <- graph <- server, clients beside server, bench on top
+(STYLE rule 1). Every room is a subpackage of ``cairn``; the rules name the rooms."""
 from __future__ import annotations
 
 import ast
@@ -9,11 +10,12 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 STDLIB = set(sys.stdlib_module_names) | {"__future__"}
+ROOMS = {"server", "graph", "frontends", "clients", "bench"}
 
 
-def modules(package: str) -> list[Path]:
-    files = sorted((REPO_ROOT / package).rglob("*.py"))
-    assert files, f"no modules under {package}/"
+def modules(room: str) -> list[Path]:
+    files = sorted((REPO_ROOT / "cairn" / room).rglob("*.py"))
+    assert files, f"no modules under cairn/{room}/"
     return files
 
 
@@ -25,8 +27,14 @@ def _absolute(node: ast.ImportFrom, path: Path, root: Path) -> str:
     return ".".join(base + ([node.module] if node.module else []))
 
 
+def _name(module: str) -> str:
+    """A room for ``cairn.<room>...``, else the top-level package."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == "cairn" and len(parts) > 1 and parts[1] in ROOMS else parts[0]
+
+
 def imported(path: Path, top_level_only: bool = False, root: Path = REPO_ROOT) -> set[str]:
-    """Top-level package names ``path`` imports; with ``top_level_only``, not inside functions."""
+    """Rooms and top-level packages ``path`` imports; with ``top_level_only``, not inside functions."""
     tree = ast.parse(path.read_text(), filename=str(path))
     if top_level_only:
         nodes, stack = [], list(tree.body)
@@ -41,9 +49,13 @@ def imported(path: Path, top_level_only: bool = False, root: Path = REPO_ROOT) -
     names = set()
     for node in nodes:
         if isinstance(node, ast.Import):
-            names.update(alias.name.split(".")[0] for alias in node.names)
+            names.update(_name(alias.name) for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
-            names.add(_absolute(node, path, root).split(".")[0])
+            module = _absolute(node, path, root)
+            if module == "cairn":       # from cairn import graph
+                names.update(_name(f"cairn.{alias.name}") for alias in node.names)
+            else:
+                names.add(_name(module))
     return names
 
 
@@ -58,28 +70,35 @@ def test_frontends_import_only_numpy_scipy_numba_and_themselves(path):
 
 
 @pytest.mark.parametrize("path", modules("graph"), ids=rel)
-def test_graph_never_imports_the_web_layer_or_clients(path):
-    forbidden = imported(path) & {"fastapi", "uvicorn", "starlette", "server", "clients", "httpx"}
+def test_graph_never_imports_the_web_layer_clients_or_benchmarks(path):
+    forbidden = imported(path) & {"fastapi", "uvicorn", "starlette", "server", "clients", "bench", "httpx"}
     assert not forbidden, f"{rel(path)} imports {sorted(forbidden)}"
 
 
 @pytest.mark.parametrize("path", modules("clients"), ids=rel)
-def test_clients_do_not_import_the_server_at_import_time(path):
-    forbidden = imported(path, top_level_only=True) & {"server", "fastapi", "uvicorn"}
+def test_clients_import_neither_the_server_nor_the_benchmarks_at_import_time(path):
+    forbidden = imported(path, top_level_only=True) & {"server", "bench", "fastapi", "uvicorn", "gtsam"}
     assert not forbidden, f"{rel(path)} imports {sorted(forbidden)} at module level"
 
 
+@pytest.mark.parametrize("path", [p for p in modules("clients") if p.name != "cli.py"], ids=rel)
+def test_only_the_cli_reaches_the_benchmarks(path):
+    assert "bench" not in imported(path), f"{rel(path)} imports bench"
+
+
 @pytest.mark.parametrize("path", modules("server"), ids=rel)
-def test_server_never_imports_clients(path):
-    assert "clients" not in imported(path), f"{rel(path)} imports clients"
+def test_server_never_imports_clients_or_benchmarks(path):
+    forbidden = imported(path) & {"clients", "bench"}
+    assert not forbidden, f"{rel(path)} imports {sorted(forbidden)}"
 
 
-def test_the_checker_sees_lazy_and_relative_imports(tmp_path):
+def test_the_checker_sees_lazy_relative_and_package_imports(tmp_path):
     # guard against a checker that cannot fail: it must see what the rules forbid
-    pkg = tmp_path / "frontends"
-    pkg.mkdir()
+    pkg = tmp_path / "cairn" / "frontends"
+    pkg.mkdir(parents=True)
     src = pkg / "m.py"
     src.write_text("import numpy\nfrom . import scan\ndef f():\n    import gtsam\n"
-                   "try:\n    import fastapi\nexcept ImportError:\n    pass\n")
-    assert imported(src, root=tmp_path) == {"numpy", "frontends", "gtsam", "fastapi"}
-    assert imported(src, top_level_only=True, root=tmp_path) == {"numpy", "frontends", "fastapi"}
+                   "    from cairn import server\n"
+                   "try:\n    import fastapi\nexcept ImportError:\n    pass\nfrom ..graph import pipeline\n")
+    assert imported(src, root=tmp_path) == {"numpy", "frontends", "gtsam", "server", "fastapi", "graph"}
+    assert imported(src, top_level_only=True, root=tmp_path) == {"numpy", "frontends", "fastapi", "graph"}

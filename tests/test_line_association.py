@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from clients.sim import drive_route, l_shaped_floor
-from frontends.line_association import AssociationParams, LineMap, segment_distance
-from frontends.lines import LineSegment, transform_segment
+from cairn.bench.sim import drive_route, l_shaped_floor
+from cairn.frontends.line_association import AssociationParams, LineMap, segment_distance
+from cairn.frontends.lines import LineSegment, transform_segment
 from test_lines import ROOMS, line_error, polygon_walls, scan_segments, wall_line
 
 POSE_COV = np.diag([0.02 ** 2, 0.02 ** 2, math.radians(1.0) ** 2])

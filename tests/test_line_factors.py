@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import L, X
 
-from clients.sim import square_room, simulate_run
-from graph.config import LineLandmarks, SessionConfig
-from graph.line_factors import (ALONG_WALL_SIGMA_M, FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, landmark_line, landmark_pose,
+from cairn.bench.sim import square_room, simulate_run
+from cairn.graph.config import LineLandmarks, SessionConfig
+from cairn.graph.line_factors import (ALONG_WALL_SIGMA_M, FLOOR_SIGMA_ALPHA_RAD, FLOOR_SIGMA_RHO_M, landmark_line, landmark_pose,
                                 line_error, pose_line_factor)
-from graph.pipeline import SlamPipeline
+from cairn.graph.pipeline import SlamPipeline
 from worlds import feed_run, position_errors
 
 EPS = 1e-6

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients.sim import square_room, simulate_run
-from frontends.pose2d import wrap_angle
-from graph.line_map import line_map_from_snapshot, to_geojson
-from graph.pipeline import SlamPipeline
+from cairn.bench.sim import square_room, simulate_run
+from cairn.frontends.pose2d import wrap_angle
+from cairn.graph.line_map import line_map_from_snapshot, to_geojson
+from cairn.graph.pipeline import SlamPipeline
 from server_helpers import sim_batches
 from worlds import feed_run
 
@@ -142,8 +142,8 @@ def test_lines_of_unknown_session_is_404(module_server):
 
 
 def test_render_draws_segments_in_colour():
-    from graph.occupancy import OccupancyGrid
-    from graph.render import render_png
+    from cairn.graph.occupancy import OccupancyGrid
+    from cairn.graph.render import render_png
 
     grid = OccupancyGrid.unknown(np.zeros(2), (40, 40), 0.05)
     png = render_png(grid, segments=[[[0.2, 1.0], [1.8, 1.0]]])

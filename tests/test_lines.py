@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from clients.sim import simulate_scan
-from frontends.lines import (ExtractionParams, LineFit, LineSegment, extract_segments, fit_line,
+from cairn.bench.sim import simulate_scan
+from cairn.frontends.lines import (ExtractionParams, LineFit, LineSegment, extract_segments, fit_line,
                              line_covariance, normalise_line, transform_segment)
-from frontends.pose2d import invert, transform_points, wrap_angle
+from cairn.frontends.pose2d import invert, transform_points, wrap_angle
 
 SIGMA_M = 0.01
 RHO_TOL_M = 0.02
@@ -240,7 +240,7 @@ def test_transform_segment_covariance_is_the_first_order_propagation():
 
 
 def test_inputs_are_checked():
-    from frontends.errors import FrontendError
+    from cairn.frontends.errors import FrontendError
 
     with pytest.raises(FrontendError, match="points must be"):
         extract_segments(np.zeros((10, 3)), np.zeros(10), 0.01)

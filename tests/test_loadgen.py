@@ -8,8 +8,8 @@ import subprocess
 
 from conftest import LiveServer
 
-from clients.cli import main
-from clients.loadgen import bench_load, peak_rss_mb, tree_pss_mb
+from cairn.clients.cli import main
+from cairn.bench.load import bench_load, peak_rss_mb, tree_pss_mb
 
 KEY = "load-key-0123456789abcdef"
 

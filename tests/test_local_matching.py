@@ -6,10 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import between, compose
-from graph.config import SessionConfig
-from graph.pipeline import SlamPipeline
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import between, compose
+from cairn.graph.config import SessionConfig
+from cairn.graph.pipeline import SlamPipeline
 from worlds import feed_run, position_errors
 
 N_SCANS = 160

@@ -8,14 +8,14 @@ import time
 import numpy as np
 import pytest
 
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import compose
-from graph.config import SessionConfig
-from graph.localisation import LocalisationPipeline, localise_globally, match_scan
-from graph.localisation_map import LocalisationMap
-from server.errors import UnknownMap
-from server.map_store import get_map
-from server.store import SCHEMA_VERSION, MapRecord, SqliteStore
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import compose
+from cairn.graph.config import SessionConfig
+from cairn.graph.localisation import LocalisationPipeline, localise_globally, match_scan
+from cairn.graph.localisation_map import LocalisationMap
+from cairn.server.errors import UnknownMap
+from cairn.server.map_store import get_map
+from cairn.server.store import SCHEMA_VERSION, MapRecord, SqliteStore
 from localisation_helpers import floor_grid, floor_map_files, panoramic_scans, position_rmse
 
 
@@ -135,7 +135,7 @@ def test_a_wheel_slip_is_caught_by_matching_the_scan_against_the_previous_one():
 
 def test_global_localisation_keeps_to_its_ray_budget(monkeypatch):
     """A hypothesis grid far too fine for the budget is coarsened until it fits, and still localises."""
-    import graph.localisation as loc
+    import cairn.graph.localisation as loc
 
     walls = l_shaped_floor().walls
     truth = np.array([9.0, 5.0, -1.0])
@@ -153,8 +153,8 @@ def test_global_localisation_keeps_to_its_ray_budget(monkeypatch):
 
 
 def test_a_scan_too_fine_for_any_panoramic_grid_is_refused():
-    from frontends.errors import FrontendError
-    from frontends.x1smsm import close_scan
+    from cairn.frontends.errors import FrontendError
+    from cairn.frontends.x1smsm import close_scan
 
     with pytest.raises(FrontendError, match="beams on the circle"):
         close_scan(np.ones(10), 0.0, 1e-7, 30.0)

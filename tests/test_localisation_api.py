@@ -12,7 +12,7 @@ from conftest import LiveServer
 from localisation_helpers import floor_map_files, position_rmse
 from server_helpers import scan_json, sim_batches, sim_run
 
-from clients.sim import l_shaped_floor, simulate_scan, square_room
+from cairn.bench.sim import l_shaped_floor, simulate_scan, square_room
 
 
 def upload(client, pgm: bytes, yaml: str):

@@ -5,7 +5,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from graph.loop_outliers import Constraint, between_chi2, fold_chain, loop_inliers, pose2_logmap
+from cairn.graph.loop_outliers import Constraint, between_chi2, fold_chain, loop_inliers, pose2_logmap
 
 
 def test_logmap_is_gtsams():

@@ -6,12 +6,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 
-from clients.sim import drive_route, simulate_scan, square_room
-from frontends.icp import IcpParams
-from frontends.pose2d import between, compose, invert, wrap_angle
-from frontends.submap import OrientedScan, orient_scan
-from graph.config import LoopClosure
-from graph.loops import CORRIDOR_ALONG_SIGMA_M, LoopCloser, LoopVerifier
+from cairn.bench.sim import drive_route, simulate_scan, square_room
+from cairn.frontends.icp import IcpParams
+from cairn.frontends.pose2d import between, compose, invert, wrap_angle
+from cairn.frontends.submap import OrientedScan, orient_scan
+from cairn.graph.config import LoopClosure
+from cairn.graph.loops import CORRIDOR_ALONG_SIGMA_M, LoopCloser, LoopVerifier
 from worlds import ROOM_LASER, ROOM_WALLS
 
 LAP_M = 16.0                        # the square room's route: a 4 m square

@@ -8,8 +8,8 @@ import pytest
 from conftest import LiveServer
 from server_helpers import sim_batches, sim_run
 
-from server.logs import JsonFormatter, LogfmtFormatter
-from server.metrics import Metrics
+from cairn.server.logs import JsonFormatter, LogfmtFormatter
+from cairn.server.metrics import Metrics
 
 SAMPLE = re.compile(r'^([a-zA-Z_:][a-zA-Z0-9_:]*)(\{(?:[a-zA-Z_]\w*="(?:[^"\\]|\\.)*",?)*\})? (-?[0-9.e+]+|NaN|\+Inf)$')
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.sim import simulate_run, square_room
-from frontends.pose2d import compose
-from graph.config import MapConfig
-from graph.occupancy import OccupancyError, OccupancyGrid, build_occupancy_grid, occupancy_from_snapshot
-from graph.snapshot import Snapshot
+from cairn.bench.sim import simulate_run, square_room
+from cairn.frontends.pose2d import compose
+from cairn.graph.config import MapConfig
+from cairn.graph.occupancy import OccupancyError, OccupancyGrid, build_occupancy_grid, occupancy_from_snapshot
+from cairn.graph.snapshot import Snapshot
 
 CFG = MapConfig()
 

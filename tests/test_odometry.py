@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontends.errors import FrontendError
-from frontends.odometry import (AlphaNoise, OdometryBuffer, compound, increment_with_covariance,
+from cairn.frontends.errors import FrontendError
+from cairn.frontends.odometry import (AlphaNoise, OdometryBuffer, compound, increment_with_covariance,
                                 start_to_end_frame)
-from frontends.pose2d import between, compose, wrap_angle
+from cairn.frontends.pose2d import between, compose, wrap_angle
 
 
 def buffer_of(stamps, poses, covs=None) -> OdometryBuffer:

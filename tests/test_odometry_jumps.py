@@ -6,11 +6,11 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from clients.evaluate import aligned_ate_rmse
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import compose
-from graph.config import SessionConfig
-from graph.pipeline import SlamPipeline
+from cairn.clients.evaluate import aligned_ate_rmse
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import compose
+from cairn.graph.config import SessionConfig
+from cairn.graph.pipeline import SlamPipeline
 
 N_SCANS = 240
 JUMP_AT = 120

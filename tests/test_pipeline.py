@@ -6,14 +6,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import graph.loops
-from clients.bench_corridors import corridor_case
-from clients.evaluate import aligned_ate_rmse
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import wrap_angle
-from graph.config import FusionMode, SessionConfig
-from graph.errors import OutOfOrder
-from graph.pipeline import SlamPipeline
+import cairn.graph.loops
+from cairn.bench.corridors import corridor_case
+from cairn.clients.evaluate import aligned_ate_rmse
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import wrap_angle
+from cairn.graph.config import FusionMode, SessionConfig
+from cairn.graph.errors import OutOfOrder
+from cairn.graph.pipeline import SlamPipeline
 from worlds import align_to_first, feed_run, position_errors, settled_ring
 
 # 300 scans (30 m) round rooms A and B of the L-shaped floor and back along the
@@ -77,7 +77,7 @@ def run_with_a_wrong_first_loop(run, monkeypatch, retract_every: int):
     estimate, 0.4 m off sideways (within the gate of an estimate that certain: accepted at once).
 
     Returns the pipeline, unsettled, and that loop's (j, k)."""
-    finish, gate, wrong, anchors = graph.loops.LoopCloser.finish, graph.loops.LoopCloser.gate, [], []
+    finish, gate, wrong, anchors = cairn.graph.loops.LoopCloser.finish, cairn.graph.loops.LoopCloser.gate, [], []
 
     def anchoring(self, *args, **kwargs):
         accepted = gate(self, *args, **kwargs)
@@ -91,8 +91,8 @@ def run_with_a_wrong_first_loop(run, monkeypatch, retract_every: int):
             found = replace(found, measurement=found.measurement + np.array([0.0, 0.4, 0.0]))
         return found
 
-    monkeypatch.setattr(graph.loops.LoopCloser, "finish", faulty)
-    monkeypatch.setattr(graph.loops.LoopCloser, "gate", anchoring)
+    monkeypatch.setattr(cairn.graph.loops.LoopCloser, "finish", faulty)
+    monkeypatch.setattr(cairn.graph.loops.LoopCloser, "gate", anchoring)
     pipeline = SlamPipeline(SessionConfig.model_validate({"loop_closure": {"retract_every": retract_every}}))
     feed_run(pipeline, run)
     return pipeline, wrong[0]

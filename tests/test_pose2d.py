@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontends.pose2d import between, compose, compose_jacobians, invert, transform_points, wrap_angle
+from cairn.frontends.pose2d import between, compose, compose_jacobians, invert, transform_points, wrap_angle
 
 RNG_POSES = np.random.default_rng(0)
 POSES = np.column_stack([RNG_POSES.uniform(-5, 5, (20, 2)), RNG_POSES.uniform(-np.pi, np.pi, 20)])

@@ -17,12 +17,12 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from frontends.errors import CairnError
-from frontends.fusion import CiCriterion, covariance_intersection
-from frontends.icp import IcpMetric, IcpParams, build_reference, match, recover_from_local_minimum
-from frontends.lines import extract_segments, fit_line, segment_from_points
-from frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covariance
-from frontends.scan import LaserScan, scan_normals, voxel_downsample
+from cairn.frontends.errors import CairnError
+from cairn.frontends.fusion import CiCriterion, covariance_intersection
+from cairn.frontends.icp import IcpMetric, IcpParams, build_reference, match, recover_from_local_minimum
+from cairn.frontends.lines import extract_segments, fit_line, segment_from_points
+from cairn.frontends.odometry import AlphaNoise, OdometryBuffer, increment_with_covariance
+from cairn.frontends.scan import LaserScan, scan_normals, voxel_downsample
 
 PROPERTY = settings(max_examples=150, deadline=None, derandomize=True, database=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from clients.cli import main
-from frontends.line_association import LineMap
-from frontends.lines import transform_segment
-from frontends.pso import AlignmentProblem, LocalMethod, PsoParams, local_align, pso_align, pso_minimise
-from frontends.pose2d import wrap_angle
+from cairn.clients.cli import main
+from cairn.frontends.line_association import LineMap
+from cairn.frontends.lines import transform_segment
+from cairn.frontends.pso import AlignmentProblem, LocalMethod, PsoParams, local_align, pso_align, pso_minimise
+from cairn.frontends.pose2d import wrap_angle
 from test_lines import ROOMS, polygon_walls, scan_segments
 
 SUCCESS_M = 0.05
@@ -88,7 +88,7 @@ def test_the_swarm_searches_globally_where_nelder_mead_stops_in_a_local_minimum(
 
 
 def test_inputs_are_checked():
-    from frontends.errors import FrontendError
+    from cairn.frontends.errors import FrontendError
 
     with pytest.raises(FrontendError, match="endpoints must be"):
         AlignmentProblem(np.zeros((3, 2)), np.zeros((3, 2)))

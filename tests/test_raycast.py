@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from clients.sim import cast_rays, l_shaped_floor
-from frontends.errors import FrontendError
-from frontends.raycast import GridMap, SegmentMap, polygon_segments
+from cairn.bench.sim import cast_rays, l_shaped_floor
+from cairn.frontends.errors import FrontendError
+from cairn.frontends.raycast import GridMap, SegmentMap, polygon_segments
 
 ROOM_M = (10.0, 6.0)                       # a room [0, 10] x [0, 6] m
 POSE = np.array([3.0, 2.0, 0.3])           # sensor pose in it (x m, y m, θ rad)

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from worlds import feed_run, position_errors, settled_ring
 
-from clients.evaluate import aligned_ate_rmse
-from clients.sim import l_shaped_floor, simulate_run
-from graph.config import SessionConfig
-from graph.loops import CORRIDOR_ALONG_SIGMA_M
-from graph.pipeline import SlamPipeline
+from cairn.clients.evaluate import aligned_ate_rmse
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.graph.config import SessionConfig
+from cairn.graph.loops import CORRIDOR_ALONG_SIGMA_M
+from cairn.graph.pipeline import SlamPipeline
 
 
 @pytest.fixture(scope="module")

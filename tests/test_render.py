@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients.sim import simulate_run, square_room
-from graph.config import MapConfig
-from graph.occupancy import OccupancyGrid, build_occupancy_grid
-from graph.render import (MapFormatError, parse_map_yaml, read_map_yaml, read_pgm, render_map_yaml,
+from cairn.bench.sim import simulate_run, square_room
+from cairn.graph.config import MapConfig
+from cairn.graph.occupancy import OccupancyGrid, build_occupancy_grid
+from cairn.graph.render import (MapFormatError, parse_map_yaml, read_map_yaml, read_pgm, render_map_yaml,
                           render_pgm, render_png)
 
 

@@ -9,10 +9,10 @@ import httpx
 import numpy as np
 import pytest
 
-from clients.carmen import CarmenLog, CarmenScan
-from clients.client import CairnClient
-from clients.progress import ProgressBar
-from clients.replay import ReplayError, batch_id, replay_log
+from cairn.clients.carmen import CarmenLog, CarmenScan
+from cairn.clients.client import CairnClient
+from cairn.clients.progress import ProgressBar
+from cairn.clients.replay import ReplayError, batch_id, replay_log
 
 
 class FakeService:

@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients.carmen import CarmenLog, CarmenScan, read_carmen_log, write_carmen_log
-from clients.client import CairnClient
-from clients.replay import replay_log
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import between
+from cairn.clients.carmen import CarmenLog, CarmenScan, read_carmen_log, write_carmen_log
+from cairn.clients.client import CairnClient
+from cairn.clients.replay import replay_log
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import between
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"
@@ -115,7 +115,7 @@ def test_simulated_floor_through_the_cairn_command(live_server, tmp_path):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
     done = subprocess.run(
-        [sys.executable, "-m", "clients.cli", "replay", str(log_path), "--url", live_server.url,
+        [sys.executable, "-m", "cairn.clients.cli", "replay", str(log_path), "--url", live_server.url,
          "--session", "sim-l-floor", "--tum", str(tum_path), "--map", str(map_path),
          "--max-range", str(SIM_MAX_RANGE_M), "--batch-size", "30", "--quiet"],
         cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=600)

@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.evaluate import aligned_ate_rmse
-from clients.sim import l_shaped_floor, simulate_run, square_room
-from graph.config import SessionConfig
-from graph.pipeline import SlamPipeline
+from cairn.clients.evaluate import aligned_ate_rmse
+from cairn.bench.sim import l_shaped_floor, simulate_run, square_room
+from cairn.graph.config import SessionConfig
+from cairn.graph.pipeline import SlamPipeline
 
 
 def feed(pipeline, run, k: int) -> None:

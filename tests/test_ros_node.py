@@ -9,22 +9,22 @@ import numpy as np
 import pytest
 from ros_bags import messages, typestore
 
-from clients.client import CairnClient
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import between
-from graph.exports import read_tum_trajectory
+from cairn.clients.client import CairnClient
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import between
+from cairn.graph.exports import read_tum_trajectory
 
 
 def test_the_node_module_imports_without_ros(monkeypatch):
     monkeypatch.setitem(sys.modules, "rclpy", None)            # as on a machine without ROS
-    node = importlib.reload(importlib.import_module("clients.ros_node"))
+    node = importlib.reload(importlib.import_module("cairn.clients.ros_node"))
     assert node.rclpy is None
     with pytest.raises(SystemExit, match="needs ROS 2"):
         node.main()
 
 
 def test_forwarded_topics_map_the_drive(live_server):
-    from clients.ros_node import Forwarder
+    from cairn.clients.ros_node import Forwarder
 
     run = simulate_run(l_shaped_floor(), 60, np.random.default_rng(4), "medium", scan_period_s=0.4, n_beams=180,
                        start_stamp_s=200.0)

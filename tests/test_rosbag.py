@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 from ros_bags import messages, typestore, write_bag, write_messages
 
-from clients.ros_messages import (
+from cairn.clients.ros_messages import (
     LaserMounting,
     RosMessageError,
     imu_to_wire,
     odometry_to_wire,
     scan_to_wire,
 )
-from clients.rosbag import RosbagError, StaticTransforms, is_ros_bag, read_ros_bag
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import compose
-from frontends.scan import LaserScan
+from cairn.clients.rosbag import RosbagError, StaticTransforms, is_ros_bag, read_ros_bag
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import compose
+from cairn.frontends.scan import LaserScan
 
 RUN = simulate_run(l_shaped_floor(), 12, np.random.default_rng(3), "low", n_beams=90, start_stamp_s=50.0)
 

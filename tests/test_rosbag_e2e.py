@@ -1,6 +1,6 @@
 """ROS bags replayed through the real server on loopback: the same map and trajectory as the CARMEN path.
 
-One simulated drive (clients.sim) is written as a CARMEN log and as real bags
+One simulated drive (cairn.bench.sim) is written as a CARMEN log and as real bags
 (tests/ros_bags.py: a ROS 1 bag, ROS 2 bags in sqlite3 and mcap storage, a plain MCAP
 file; odometry as an Odometry topic or as /tf, the laser level or upside down, its
 mounting in /tf_static). Each bag is replayed by ``cairn replay`` and must give what
@@ -17,13 +17,13 @@ from PIL import Image
 from scipy.ndimage import binary_dilation
 from ros_bags import write_bag
 
-from clients.carmen import CarmenLog, CarmenScan
-from clients.cli import main as cairn
-from clients.client import CairnClient
-from clients.replay import replay_log
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import between
-from graph.exports import read_tum_trajectory
+from cairn.clients.carmen import CarmenLog, CarmenScan
+from cairn.clients.cli import main as cairn
+from cairn.clients.client import CairnClient
+from cairn.clients.replay import replay_log
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import between
+from cairn.graph.exports import read_tum_trajectory
 
 SCANS = 100
 BASE2LASER = (0.2, 0.05, 0.1)
@@ -117,8 +117,8 @@ class Terminal(io.StringIO):
 
 
 def test_progress_follows_the_processing(server, tmp_path):
-    from clients.ros_replay import replay_drive
-    from clients.rosbag import read_ros_bag
+    from cairn.clients.ros_replay import replay_drive
+    from cairn.clients.rosbag import read_ros_bag
 
     drive = read_ros_bag(write_bag(tmp_path / "drive.mcap", RUN, "plain-mcap"))
     tty = Terminal()

@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.sim import simulate_scan, square_room
-from frontends.errors import FrontendError
-from frontends.pose2d import rotation, transform_points
-from frontends.scan import LaserScan, scan_normals, voxel_downsample, voxel_indices
+from cairn.bench.sim import simulate_scan, square_room
+from cairn.frontends.errors import FrontendError
+from cairn.frontends.pose2d import rotation, transform_points
+from cairn.frontends.scan import LaserScan, scan_normals, voxel_downsample, voxel_indices
 
 ROOM = square_room(8.0)                       # walls on x = 0, 8 and y = 0, 8
 

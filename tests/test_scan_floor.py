@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
-from clients.evaluate import aligned_ate_rmse
-from clients.scan_floor import FloorError, reference_floor, scan_floor
-from clients.sim import rooms_floorplan, simulate_run
-from frontends.pose2d import between, compose
+from cairn.clients.carmen import CarmenScan, read_carmen_log, write_carmen_log
+from cairn.clients.evaluate import aligned_ate_rmse
+from cairn.bench.scan_floor import FloorError, reference_floor, scan_floor
+from cairn.bench.sim import rooms_floorplan, simulate_run
+from cairn.frontends.pose2d import between, compose
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import time
 from app_server import AppServer
 from server_helpers import sim_batches, sim_run
 
-from graph.errors import OutOfOrder
-from graph.pipeline import SlamPipeline
+from cairn.graph.errors import OutOfOrder
+from cairn.graph.pipeline import SlamPipeline
 
 
 class FailingPipeline(SlamPipeline):

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.sim import (cast_rays, dead_end_corridor, drift_odometry, l_shaped_floor, ring_corridor, rooms_floorplan,
+from cairn.bench.sim import (cast_rays, dead_end_corridor, drift_odometry, l_shaped_floor, ring_corridor, rooms_floorplan,
                          simulate_run, simulate_scan, square_room)
-from frontends.pose2d import between
+from cairn.frontends.pose2d import between
 
 PLANS = {"square": square_room(), "l_shaped": l_shaped_floor(), "rooms": rooms_floorplan(np.random.default_rng(7)),
          "ring": ring_corridor(), "dead_end": dead_end_corridor()}

@@ -7,10 +7,10 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from clients.bench_spots import ROOM_WALLS, SIGMA_PX, SIGMA_RANGE_M, first_wall, seed_rig
-from frontends.spots import SpotMeasurement, measure, triangulate, wall_lines
-from graph.line_factors import landmark_line
-from graph.spot_factors import (spot_error, spot_factor, spot_noise, spot_on_line_factor, spot_on_wall_factor,
+from cairn.bench.spots import ROOM_WALLS, SIGMA_PX, SIGMA_RANGE_M, first_wall, seed_rig
+from cairn.frontends.spots import SpotMeasurement, measure, triangulate, wall_lines
+from cairn.graph.line_factors import landmark_line
+from cairn.graph.spot_factors import (spot_error, spot_factor, spot_noise, spot_on_line_factor, spot_on_wall_factor,
                                 spot_wall_error, spot_wall_noise)
 
 EPS = 1e-6

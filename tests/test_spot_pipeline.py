@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from clients.sim import simulate_run, simulate_spots, square_room
-from frontends.spots import SpotError, SpotMeasurement
-from graph.config import SessionConfig
-from graph.pipeline import SlamPipeline
-from graph.spot_map import direct_spot_factor, offset_spot_on_line_factor
-from graph.spot_factors import spot_noise
+from cairn.bench.sim import simulate_run, simulate_spots, square_room
+from cairn.frontends.spots import SpotError, SpotMeasurement
+from cairn.graph.config import SessionConfig
+from cairn.graph.pipeline import SlamPipeline
+from cairn.graph.spot_map import direct_spot_factor, offset_spot_on_line_factor
+from cairn.graph.spot_factors import spot_noise
 from worlds import position_errors
 
 # A forward camera and three spot lasers fanned across it, as on seed 001's robot (heights in m)

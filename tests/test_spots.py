@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from frontends.errors import CairnError
-from frontends.spots import (PinholeCamera, SpotError, SpotLaser, SpotMeasurement, SpotRig, UnknownLaser,
+from cairn.frontends.errors import CairnError
+from cairn.frontends.spots import (PinholeCamera, SpotError, SpotLaser, SpotMeasurement, SpotRig, UnknownLaser,
                              beam_range, measure, nearest_wall, triangulate, wall_lines, wall_point)
 
 ROOM = np.array([[-2.5, -2.5, 2.5, -2.5], [2.5, -2.5, 2.5, 2.5], [2.5, 2.5, -2.5, 2.5], [-2.5, 2.5, -2.5, -2.5]])

@@ -6,9 +6,9 @@ import pytest
 from server_helpers import odometry_json, scan_json
 from test_spot_pipeline import RIG
 
-from clients.client import CairnClient, ClientError
-from clients.sim import simulate_run, simulate_spots, square_room
-from graph.config import SpotConfig
+from cairn.clients.client import CairnClient, ClientError
+from cairn.bench.sim import simulate_run, simulate_spots, square_room
+from cairn.graph.config import SpotConfig
 
 
 def read_tum(text: str) -> np.ndarray:

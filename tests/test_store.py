@@ -6,8 +6,8 @@ import threading
 
 import pytest
 
-from server.errors import BatchConflict, IdempotencyKeyInUse, StaleStamp, StorageFull, UnknownSession
-from server.store import SqliteStore, StoreCorrupt
+from cairn.server.errors import BatchConflict, IdempotencyKeyInUse, StaleStamp, StorageFull, UnknownSession
+from cairn.server.store import SqliteStore, StoreCorrupt
 
 
 def payload(odom_stamps=(), scan_stamps=()):

@@ -21,9 +21,9 @@ from conftest import LiveServer
 from PIL import Image
 from ros_bags import write_bag
 
-from clients.client import CairnClient
-from clients.rosbag import read_ros_bag
-from clients.sim import l_shaped_floor, simulate_run
+from cairn.clients.client import CairnClient
+from cairn.clients.rosbag import read_ros_bag
+from cairn.bench.sim import l_shaped_floor, simulate_run
 
 CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} absent (apt-get install chromium)")

@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from clients.sim import l_shaped_floor, simulate_run
-from clients.wheel_synth import synthesize_wheel_streams
-from frontends.errors import FrontendError
-from frontends.pose2d import between
-from frontends.wheels import WheelImuOdometry, arc_jacobians, arc_step
-from graph.config import WheelConfig
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.clients.wheel_synth import synthesize_wheel_streams
+from cairn.frontends.errors import FrontendError
+from cairn.frontends.pose2d import between
+from cairn.frontends.wheels import WheelImuOdometry, arc_jacobians, arc_step
+from cairn.graph.config import WheelConfig
 
 DIAMETER_M, TICKS, TRACK_M = 0.2, 1024.0, 0.5
 METRES_PER_TICK = math.pi * DIAMETER_M / TICKS

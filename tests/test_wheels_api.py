@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from server_helpers import odometry_json, scan_json
 
-from clients.carmen import CarmenLog, CarmenScan
-from clients.client import CairnClient
-from clients.replay import OdometrySource, replay_log
-from clients.sim import l_shaped_floor, simulate_run
-from frontends.pose2d import between
+from cairn.clients.carmen import CarmenLog, CarmenScan
+from cairn.clients.client import CairnClient
+from cairn.clients.replay import OdometrySource, replay_log
+from cairn.bench.sim import l_shaped_floor, simulate_run
+from cairn.frontends.pose2d import between
 
 WHEELS = {"wheel_diameter_m": 0.15, "ticks_per_revolution": 2048, "track_width_m": 0.4}
 
@@ -168,7 +168,7 @@ def test_scans_with_wheels_are_processed_once_covered(http):
 def test_a_version_1_store_gains_the_wheel_columns(tmp_path):
     import sqlite3
 
-    from server.store import SqliteStore
+    from cairn.server.store import SqliteStore
 
     path = tmp_path / "v1.sqlite"
     db = sqlite3.connect(path)

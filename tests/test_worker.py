@@ -6,11 +6,11 @@ import time
 import numpy as np
 import pytest
 
-from frontends.errors import FrontendError
-from graph.snapshot import Snapshot
-from server.manager import SessionManager
-from server.schemas import BatchIn
-from server.store import SqliteStore
+from cairn.frontends.errors import FrontendError
+from cairn.graph.snapshot import Snapshot
+from cairn.server.manager import SessionManager
+from cairn.server.schemas import BatchIn
+from cairn.server.store import SqliteStore
 
 
 class RecordingPipeline:
@@ -103,7 +103,7 @@ def test_restart_replays_the_log(tmp_path):
 
 
 def test_an_idle_session_releases_its_pipeline_child_and_gets_it_back(tmp_path, monkeypatch):
-    monkeypatch.setattr("server.worker.RELEASE_AFTER_S", 0.3)
+    monkeypatch.setattr("cairn.server.worker.RELEASE_AFTER_S", 0.3)
     made = []
 
     def factory(config):

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.sim import DRIFT, NoiseLevel, drift_odometry
-from clients.world_geometry import Geometry, GlassModel, cast_rays, distance_to_geometry, nearest_primitive
-from clients.world_metrics import edge_nees, pose2_log, summarise_nees, true_wall_line, wall_error
-from clients.world_sim import drive_poses, route_length_m, simulate_drive, simulate_world_scan
-from clients.worlds import BUILDERS, get_world
-from frontends.pose2d import between, compose, transform_points
+from cairn.bench.sim import DRIFT, NoiseLevel, drift_odometry
+from cairn.bench.world_geometry import Geometry, GlassModel, cast_rays, distance_to_geometry, nearest_primitive
+from cairn.bench.world_metrics import edge_nees, pose2_log, summarise_nees, true_wall_line, wall_error
+from cairn.bench.world_sim import drive_poses, route_length_m, simulate_drive, simulate_world_scan
+from cairn.bench.worlds import BUILDERS, get_world
+from cairn.frontends.pose2d import between, compose, transform_points
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 NOISY_ODOMETRY = REPO_ROOT.parent / "shared" / "bench" / "noisy_odometry.py"
@@ -176,7 +176,7 @@ def referee_moments(d, level: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cairn_increments(d, level: str, n: int, seed: int) -> np.ndarray:
-    """(n, 3) noisy increments clients.sim makes of n equal true increments d."""
+    """(n, 3) noisy increments cairn.bench.sim makes of n equal true increments d."""
     true = np.zeros((n + 1, 3))
     for i in range(n):
         true[i + 1] = compose(true[i], d)
@@ -293,7 +293,7 @@ def test_true_wall_line():
 # -- the command --------------------------------------------------------------------------------
 
 def test_cairn_bench_worlds_end_to_end(tmp_path, capsys):
-    from clients.cli import main
+    from cairn.clients.cli import main
 
     assert main(["bench", "worlds", "--worlds", "home/tour", "--levels", "medium", "--seeds", "1", "--max-scans", "50",
                  "--out", str(tmp_path)]) == 0
@@ -314,8 +314,8 @@ def test_cairn_bench_worlds_end_to_end(tmp_path, capsys):
 
 
 def test_an_unknown_world_or_drive_is_refused_by_name():
-    from clients.bench_worlds import world_cases
-    from clients.world_sim import WorldError
+    from cairn.bench.world_matrix import world_cases
+    from cairn.bench.world_sim import WorldError
 
     with pytest.raises(WorldError, match="unknown world 'moon'"):
         world_cases(["moon"])
@@ -325,9 +325,9 @@ def test_an_unknown_world_or_drive_is_refused_by_name():
 
 
 def test_line_nees_finds_the_true_wall_of_a_segment_across_collinear_pieces():
-    from clients.world_metrics import LineSighting, line_rows
-    from frontends.scan import LaserScan
-    from graph.line_map import scan_segments
+    from cairn.bench.world_metrics import LineSighting, line_rows
+    from cairn.frontends.scan import LaserScan
+    from cairn.graph.line_map import scan_segments
 
     # A wall y = 2 made of 1 m pieces 0.2 m apart, each piece's short sides drawn (pallets side by side):
     # the segment seen along it must be scored against y = 2, not against a side

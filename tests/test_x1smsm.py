@@ -6,11 +6,11 @@ import math
 import numpy as np
 import pytest
 
-from clients.sim import cast_rays, l_shaped_floor, rooms_floorplan
-from frontends.errors import FrontendError
-from frontends.pose2d import wrap_angle
-from frontends.raycast import GridMap, SegmentMap
-from frontends.x1smsm import (X1smsmParams, close_scan, global_localise, map_scan_function, rank_hypotheses,
+from cairn.bench.sim import cast_rays, l_shaped_floor, rooms_floorplan
+from cairn.frontends.errors import FrontendError
+from cairn.frontends.pose2d import wrap_angle
+from cairn.frontends.raycast import GridMap, SegmentMap
+from cairn.frontends.x1smsm import (X1smsmParams, close_scan, global_localise, map_scan_function, rank_hypotheses,
                               x1smsm_match)
 
 N_RAYS = 360

@@ -1,12 +1,12 @@
-"""Synthetic worlds and scans shared by the estimation-core tests (built on clients.sim)."""
+"""Synthetic worlds and scans shared by the estimation-core tests (built on cairn.bench.sim)."""
 from __future__ import annotations
 
 from functools import lru_cache
 
 import numpy as np
 
-from clients.sim import SimRun, l_shaped_floor, ring_corridor, simulate_run, simulate_scan
-from frontends.pose2d import compose, invert
+from cairn.bench.sim import SimRun, l_shaped_floor, ring_corridor, simulate_run, simulate_scan
+from cairn.frontends.pose2d import compose, invert
 
 # Room A of the L-shaped floor (x 0-6, y 2-8), seen through its two doorways:
 # walls on every side but no symmetry a matcher could confuse.
@@ -50,9 +50,9 @@ def settled_ring(corridor_constraints: bool = True, corridor_searches: bool = Tr
     ``refinement.corridor_constraints``, ``loop_closure.corridor_searches`` and ``lines.enabled`` (off:
     the walls as landmarks would hold the corridors on their own), then settled: (run, pipeline, ATE
     before settling). Cached: the tests that share it only read it."""
-    from clients.evaluate import aligned_ate_rmse
-    from graph.config import SessionConfig
-    from graph.pipeline import SlamPipeline
+    from cairn.clients.evaluate import aligned_ate_rmse
+    from cairn.graph.config import SessionConfig
+    from cairn.graph.pipeline import SlamPipeline
 
     run = ring_laps(seed, n_scans)
     pipeline = SlamPipeline(SessionConfig(refinement={"corridor_constraints": corridor_constraints},

@@ -1,0 +1,1 @@
+"""Benchmarks, load generation and the simulator they share: ``cairn bench ...``."""

@@ -1,4 +1,0 @@
-"""``python -m server --host H --port P --data-dir D``."""
-from server.main import main
-
-main()
