@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 
 LEVELS = ("medium", "high")
 SEEDS = (1, 2, 3, 4, 5)
-# Issue 25's targets: mean ATE at medium noise, m, one configuration for all; high within 2x medium
+# The targets: mean ATE at medium noise, m, one configuration for all; high within 2x medium
 TARGET_ATE_M = {"office": 0.02, "home": 0.02, "hall": 0.05, "warehouse": 0.05, "corridor": 0.3, "campus": 0.10}
 HIGH_OVER_MEDIUM = 2.0
 NEES_KINDS = ("fused", "scan", "odometry", "loop", "refinement", "line")
@@ -223,7 +223,7 @@ def _cells(runs: Sequence[Mapping[str, Any]]) -> dict[tuple[str, str, str], list
 
 def summarise(runs: Sequence[Mapping[str, Any]], nees_rows: Mapping[str, list]) -> list[dict[str, Any]]:
     """Per world, drive and level: means over seeds (ATE also its largest), the NEES pooled over
-    seeds, and issue 25's target (medium: ATE ≤ the world's target; high: within 2x medium)."""
+    seeds, and the world's target (medium: ATE ≤ the world's target; high: within 2x medium)."""
     cells = _cells(runs)
     out = []
     for (world, drive, level), rs in cells.items():
@@ -301,7 +301,7 @@ def table_row(r: Mapping[str, Any]) -> str:
 
 
 def format_summary(summary: Sequence[Mapping[str, Any]]) -> str:
-    lines = ["summary (mean over seeds; ate max = the worst seed; wall and floor: median/p90 cm; target: issue 25's "
+    lines = ["summary (mean over seeds; ate max = the worst seed; wall and floor: median/p90 cm; target: the world's "
              "at medium, 2x medium at high):",
              f"{'world':<9} {'drive':<15} {'level':<6} {'seeds':<9} {'ate_rmse':>8} {'ate max':>8} {'rpe1_t':>7} "
              f"{'rpe1_r':>6} {'final_t':>7} {'wall cm':>11} {'floor cm':>11} {'odom m':>6}  target"]
@@ -323,7 +323,7 @@ def format_nees(summary: Sequence[Mapping[str, Any]], over_worlds: Mapping[str, 
     """NEES / dimension per edge kind (edges), pooled over seeds per cell, then over the worlds per level."""
     kinds = [k for k in NEES_KINDS if any(k in g["nees"] for g in summary)]
     head = f"{'world':<9} {'drive':<15} {'level':<6} " + " ".join(f"{k:>14}" for k in kinds)
-    lines = ["NEES / dimension per edge kind against the truth (edges; 1 = honest covariance, issue 25's band "
+    lines = ["NEES / dimension per edge kind against the truth (edges; 1 = honest covariance, the band "
              "0.5-2; pose edges dimension 3, or 2 for corridor loops, lines 2):", head]
     for g in summary:
         lines.append(f"{g['world']:<9} {g['drive']:<15} {g['level']:<6} "

@@ -86,8 +86,7 @@ class ScanMatching(_Strict):
     min_correspondence_m: float = Field(0.1, gt=0, description="association gate the schedule shrinks to")
     range_sigma_m: float = Field(0.02, gt=0, description="laser range noise, for the ICP covariance")
     submap_keyframes: int = Field(
-        8, ge=1, le=200, description="recent keyframes in the local map (8 was the best of 6-20 on the shared "
-                                     "logs' replicas; README, Results)")
+        8, ge=1, le=200, description="recent keyframes in the local map")
     min_travel_m: float = Field(
         0.05, ge=0, description="a scan that moved less than this (and min_turn_rad) since the last matched one, "
                                 "and makes no keyframe, is placed by odometry from it: a fast lidar's scans are "

@@ -1,7 +1,7 @@
 """Server settings: one pydantic-settings root, read from ``CAIRN_*`` environment variables.
 
 The limits are part of the API contract (a request over one is refused with a
-4xx problem naming the limit), so they are documented here, in the README and in /docs.
+4xx problem naming the limit), so they are documented here, in docs/configuration.md and in /docs.
 What each protects:
 
 - ``max_body_bytes``, ``body_timeout_s``: a huge or slow upload is refused (413 / 408)
