@@ -225,3 +225,12 @@ def test_the_command_scores_the_first_scans_of_intel_with_the_referee(tmp_path, 
     ours, referee = evaluate_scorer(ref, est), referee_scorer(SHARED)(ref, est)
     for key in ("coverage", "ate_rmse", "ate_rot", "rpe1_t", "rpe1_r", "rpe10_t", "final_t", "final_r"):
         assert ours[key] == pytest.approx(referee[key], rel=1e-4, abs=1e-5), key
+
+
+def test_the_benchmarks_find_the_shared_folder_beside_the_checkout():
+    from cairn.bench.load import REPO_ROOT as load_root
+    from cairn.bench.slam import default_shared_dir
+    from cairn.bench.x1smsm import default_shared_dir as x1smsm_shared
+
+    assert default_shared_dir() == x1smsm_shared() == SHARED.resolve()
+    assert load_root == REPO_ROOT and (load_root / "pyproject.toml").is_file()

@@ -38,7 +38,7 @@ import numpy as np
 
 from cairn.frontends.errors import CairnError
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]   # the checkout: cairn/bench/load.py
 STARTUP_TIMEOUT_S = 60.0
 
 

@@ -115,7 +115,7 @@ class RunResult:
 
 def default_shared_dir() -> Path:
     """``../shared`` beside the checkout this module lives in."""
-    return Path(__file__).resolve().parents[1].parent / "shared"
+    return Path(__file__).resolve().parents[2].parent / "shared"
 
 
 def check_shared_dir(shared: str | Path | None) -> Path:

@@ -68,7 +68,7 @@ class Environment:
 
 def default_shared_dir() -> Path:
     """``../shared`` beside the checkout this module lives in."""
-    return Path(__file__).resolve().parents[1].parent / "shared"
+    return Path(__file__).resolve().parents[2].parent / "shared"
 
 
 def check_shared_dir(shared: str | Path | None, buildings: Sequence[str] = BUILDINGS) -> Path:
