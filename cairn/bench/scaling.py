@@ -153,11 +153,13 @@ def run_drive(drive: Drive, seed: int = 0, level: str = "medium", window_s: floa
 
 
 def hour_verdict(report: dict[str, Any], lap_min: float) -> dict[str, Any]:
-    """The first full window after the first lap (the map stops growing) against the last one."""
+    """The first full window after the first lap (the map stops growing) against the last one. A
+    drive shortened to less than a lap and a window compares its second window (``after_lap`` false)."""
     windows = report["windows"]
-    first = next(w for w in windows if w["start_min"] >= lap_min)
+    after = [w for w in windows if w["start_min"] >= lap_min]
+    first = after[0] if len(after) > 1 else windows[min(1, len(windows) - 1)]
     last = windows[-1]
-    return {"first": first, "last": last,
+    return {"first": first, "last": last, "after_lap": len(after) > 1,
             "time_ratio": round(last["ms_per_scan"] / first["ms_per_scan"], 3),
             "memory_ratio": round(last["rss_mb"] / first["rss_mb"], 3)}
 
