@@ -27,7 +27,7 @@ from cairn.graph.line_landmarks import LineLandmarks
 from cairn.graph.local_matching import inverse_psd
 from cairn.graph.loop_search import LoopSearch
 from cairn.graph.measurement_input import MeasurementInput
-from cairn.graph.refinement import refinement_constraints
+from cairn.graph.refinement import ScansInMap, refinement_constraints
 from cairn.graph.revisit import Revisits, transfer
 from cairn.graph.sequential import SequentialMatching
 from cairn.graph.snapshot import Snapshot
@@ -349,8 +349,9 @@ class SlamPipeline:
             return
         t0 = time.perf_counter()
         keyframes = [k for k in range(c.refined, n) if k % cfg.every_keyframes == 0]
-        args = (self._graph.poses(), self._track.scans)
-        rest = (self._sequential.icp, cfg, self.config.scan_matching.covariance_inflation)
+        poses, scans = self._graph.poses(), self._track.scans
+        args = (poses, scans)
+        rest = (self._sequential.icp, cfg, self.config.scan_matching.covariance_inflation, ScansInMap(poses, scans))
         # every other keyframe's matches in the background thread, the rest here meanwhile
         half = self._worker.submit(refinement_constraints, *args, keyframes[1::2], *rest)
         constraints = refinement_constraints(*args, keyframes[0::2], *rest) + half.result()

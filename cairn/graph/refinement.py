@@ -42,8 +42,8 @@ class RefinementConstraint:
 
 
 def refinement_constraints(poses: np.ndarray, scans: list[OrientedScan], keyframes: Iterable[int],
-                           icp: IcpParams, cfg: MapRefinement, covariance_inflation: float
-                           ) -> list[RefinementConstraint]:
+                           icp: IcpParams, cfg: MapRefinement, covariance_inflation: float,
+                           placed: ScansInMap | None = None) -> list[RefinementConstraint]:
     """Constraints for ``keyframes`` against the others' local maps.
 
     poses (n, 3) optimised keyframe poses, map frame; scans: each keyframe's points with
@@ -51,10 +51,11 @@ def refinement_constraints(poses: np.ndarray, scans: list[OrientedScan], keyfram
     more than ``min_gap_keyframes`` away along the path; each constraint is k's pose in the
     nearest of them (j). The scans are placed in the map frame once and matched there: the
     same residuals as in j's frame, so the pose and its covariance only change frames.
+    ``placed``: those placed scans, when the caller has them (threads refining halves share one).
     """
     poses = np.asarray(poses, float)
     tree = cKDTree(poses[:, :2])
-    placed = _ScansInMap(poses, scans)
+    placed = placed if placed is not None else ScansInMap(poses, scans)
     out = []
     for k in keyframes:
         near = np.asarray(tree.query_ball_point(poses[k, :2], cfg.radius_m), dtype=np.int64)
@@ -87,20 +88,28 @@ def refinement_constraints(poses: np.ndarray, scans: list[OrientedScan], keyfram
     return out
 
 
-class _ScansInMap:
-    """Every keyframe's oriented points in the map frame, concatenated, for local maps cut from them."""
+class ScansInMap:
+    """Every keyframe's oriented points in the map frame, concatenated, for local maps cut from them.
+
+    Filled scan by scan, so building it holds the result and one scan's temporaries, no more.
+    """
 
     def __init__(self, poses: np.ndarray, scans: list[OrientedScan]):
-        sizes = np.array([sc.size for sc in scans])
+        sizes = np.array([sc.size for sc in scans], dtype=np.int64)
         self._starts = np.concatenate([[0], np.cumsum(sizes)])
-        owner = np.repeat(np.arange(len(scans)), sizes)
-        c, s = np.cos(poses[owner, 2]), np.sin(poses[owner, 2])
-        pts = np.vstack([sc.points for sc in scans])
-        nrm = np.vstack([sc.normals for sc in scans])
-        self.points = np.column_stack([poses[owner, 0] + c * pts[:, 0] - s * pts[:, 1],
-                                       poses[owner, 1] + s * pts[:, 0] + c * pts[:, 1]])
-        self.normals = np.column_stack([c * nrm[:, 0] - s * nrm[:, 1], s * nrm[:, 0] + c * nrm[:, 1]])
-        self.planar = np.concatenate([sc.planar for sc in scans])
+        n = int(self._starts[-1])
+        self.points, self.normals = np.empty((n, 2)), np.empty((n, 2))
+        self.planar = np.empty(n, dtype=bool)
+        cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        for i, sc in enumerate(scans):
+            a, b = self._starts[i], self._starts[i + 1]
+            c, s = cos[i], sin[i]
+            pts, nrm = sc.points, sc.normals
+            self.points[a:b, 0] = poses[i, 0] + c * pts[:, 0] - s * pts[:, 1]
+            self.points[a:b, 1] = poses[i, 1] + s * pts[:, 0] + c * pts[:, 1]
+            self.normals[a:b, 0] = c * nrm[:, 0] - s * nrm[:, 1]
+            self.normals[a:b, 1] = s * nrm[:, 0] + c * nrm[:, 1]
+            self.planar[a:b] = sc.planar
 
     def reference(self, keyframes: np.ndarray, voxel_m: float) -> ReferenceCloud:
         """The local map of keyframes (increasing), thinned to a voxel each."""
