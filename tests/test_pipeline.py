@@ -154,6 +154,16 @@ def test_same_calls_give_identical_snapshots(run, ci_pipeline):
     assert_same_snapshot(ci_pipeline.snapshot(), again.snapshot())
 
 
+def test_the_recovery_from_local_minima_runs_only_when_configured(short_run):
+    counts = {}
+    for recovery in (False, True):
+        pipeline = SlamPipeline(SessionConfig(scan_matching={"recovery": recovery, "recovery_quality_m2": 1e-9}))
+        feed_run(pipeline, short_run)
+        counts[recovery] = pipeline.status()["scan_matching"]["recovered"]
+        pipeline.close()
+    assert counts[False] == 0 and counts[True] > 0, counts
+
+
 def test_looking_at_the_estimate_changes_nothing_later(run, ci_pipeline):
     """Snapshots (with covariances, as an idle session publishes them) taken while keyframes wait for
     iSAM2 leave the rest of the run as it was: a service's estimate does not depend on when anyone looked."""

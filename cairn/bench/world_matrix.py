@@ -174,6 +174,7 @@ def run_case(job: _Job) -> dict[str, Any]:
             "scores": scores, "odometry_ate_m": aligned_ate_rmse(run.true_poses, run.odom_poses),
             "wall_error": wall.as_dict(), "wall_floor": floor.as_dict(),
             "loop_closures": {k: int(loops.get(k, 0)) for k in ("candidates", "accepted", "rejected", "retracted")},
+            "recoveries": int((status.get("scan_matching") or {}).get("recovered", 0)),
             "nees": summarise_nees(nees_rows), "time_split_s": time_split(status, wall_s),
             "_nees": nees_rows}
 

@@ -105,6 +105,13 @@ class ScanMatching(_Strict):
     odometry_gate_chi2: float = Field(
         21.1, gt=0, description="a match whose increment is further from the odometry than this Mahalanobis "
                                 "distance (odometry covariance, 3 dof, ~99.99 %) is refined near the guess or refused")
+    recovery: bool = Field(
+        False, description="Costa et al.'s recovery from local minima: a match whose quality index (mean squared "
+                           "residual of its correspondences) exceeds recovery_quality_m2 is restarted from six "
+                           "perturbed guesses and the best kept. Off by default: on the exact-truth worlds it "
+                           "fires where far returns are noisy, not in wrong minima, and helps no world beyond "
+                           "seed noise (docs/benchmarks.md)")
+    recovery_quality_m2: float = Field(4e-4, gt=0, description="the paper's threshold on the quality index, m²")
     min_support: float = Field(
         10.0, ge=0, description="pairs needed along a direction before its information counts in full "
                                 "(fewer: a corridor's few door frames; 0 = off)")

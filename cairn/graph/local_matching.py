@@ -1,6 +1,7 @@
 """Scan-to-submap matching: the robust front end of every keyframe edge.
 
-ICP from the odometry guess with seed 003's recovery and a basin check; a
+ICP from the odometry guess (restarted from perturbed guesses when its quality index is poor, seed
+003's recovery, if ``scan_matching.recovery`` is on) and a basin check; a
 correlative warm start (seed 002's yaw grid) when ICP fails or the guess is too
 uncertain in heading; an odometry-consistency gate against slides. Counters
 say which of these happened.
@@ -119,17 +120,18 @@ class SubmapMatcher:
         return result.inlier_ratio >= sm.min_inlier_ratio and result.rmse_m <= sm.max_rmse_m
 
     def _icp_from(self, points_base, guess) -> IcpResult | None:
-        """ICP with seed 003's recovery and a basin check; None when it has too few pairs."""
+        """ICP (with the recovery from local minima, when configured) and a basin check; None when it has
+        too few pairs."""
         sm = self.cfg
         try:
             result = icp_match(points_base, self.reference, guess, self.icp)
-            better = recover_from_local_minimum(
-                points_base, self.reference, result, self.icp,
-                quality_threshold_m2=(0.5 * sm.min_correspondence_m) ** 2,
-                offset_m=0.5 * sm.max_correspondence_m, offset_rad=0.1)
-            if better is not result:
-                self.counters.recovered += 1
-            result = better
+            if sm.recovery:
+                better = recover_from_local_minimum(
+                    points_base, self.reference, result, self.icp, quality_threshold_m2=sm.recovery_quality_m2,
+                    offset_m=0.5 * sm.max_correspondence_m, offset_rad=0.1)
+                if better is not result:
+                    self.counters.recovered += 1
+                result = better
         except DegenerateMatch as exc:
             log.debug("scan match failed: %s", exc)
             return None
