@@ -358,7 +358,7 @@ def _loop_counts(status: Mapping[str, Any]) -> dict[str, int]:
     return {k: int(loops.get(k, 0)) for k in ("candidates", "accepted", "rejected")}
 
 
-class _InlineExecutor:
+class InlineExecutor:
     """``map`` in this process, for ``jobs == 1``: timings undisturbed, errors with full tracebacks."""
 
     def __enter__(self):
@@ -375,7 +375,7 @@ class _InlineExecutor:
 def _executor(jobs: int):
     if jobs < 1:
         raise BenchError(f"jobs must be at least 1, got {jobs}")
-    return _InlineExecutor() if jobs == 1 else ProcessPoolExecutor(max_workers=jobs)
+    return InlineExecutor() if jobs == 1 else ProcessPoolExecutor(max_workers=jobs)
 
 
 # -- summary and report ------------------------------------------------------------

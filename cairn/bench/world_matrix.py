@@ -27,6 +27,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from cairn.bench.slam import InlineExecutor
 from cairn.bench.world_metrics import (LineSightingLog, line_rows, pose_edge_rows, summarise_nees, wall_error)
 from cairn.bench.world_sim import WorldError, WorldRun, simulate_drive
 from cairn.bench.worlds import BUILDERS, get_world
@@ -196,21 +197,7 @@ def write_maps(stem: Path, snapshot, map_cfg, geometry, ref2est) -> None:
 def _executor(jobs: int):
     if jobs < 1:
         raise WorldError(f"jobs must be at least 1, got {jobs}")
-    return _Inline() if jobs == 1 else ProcessPoolExecutor(max_workers=jobs)
-
-
-class _Inline:
-    """``map`` in this process, for ``jobs == 1``: timings undisturbed, errors with full tracebacks."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-    @staticmethod
-    def map(fn, items):
-        return map(fn, items)
+    return InlineExecutor() if jobs == 1 else ProcessPoolExecutor(max_workers=jobs)
 
 
 # -- summaries -----------------------------------------------------------------------------
