@@ -1,4 +1,4 @@
-"""Line-segment extraction: polygon rooms, seed 001 ch. 5's two-line scene, regression, merging, covariance."""
+"""Line-segment extraction: polygon rooms, ray-cast worlds whose walls are known, regression, merging, covariance."""
 from __future__ import annotations
 
 import math
@@ -7,9 +7,12 @@ import numpy as np
 import pytest
 
 from cairn.bench.sim import simulate_scan
+from cairn.bench.world_geometry import nearest_primitive
+from cairn.bench.world_sim import LaserSpec, drive_poses, simulate_world_scan
+from cairn.bench.worlds import get_world
 from cairn.frontends.lines import (ExtractionParams, LineFit, LineSegment, extract_segments, fit_line,
                              line_covariance, normalise_line, transform_segment)
-from cairn.frontends.pose2d import invert, transform_points, wrap_angle
+from cairn.frontends.pose2d import compose, invert, transform_points, wrap_angle
 
 SIGMA_M = 0.01
 RHO_TOL_M = 0.02
@@ -94,38 +97,71 @@ def test_segments_are_normal_form_with_projected_endpoints():
         assert seg.n_points >= ExtractionParams().min_points
 
 
-# -- seed 001 ch. 5 -------------------------------------------------------------------
+# -- ray-cast worlds whose walls are known --------------------------------------------
 
-# Seed 001 ch. 5 gives the scene as: a 5 m x 5 m room, a laser with 180° scans in 0.5° steps,
-# clustering threshold 30 cm and splitting threshold 50 cm, two walls (its Fig. 28, drawn,
-# not tabulated) and their fitted lines ρ = 119.8264 cm, α = 44.7984° and ρ = 12.0180 cm,
-# α = -42.7858°. The walls' coordinates are only in the figure, so the scene here takes the
-# reported fits as the walls' lines, meeting in a corner and each running to the room's axes,
-# scanned from the seed's robot state (x = 20 cm, y = 30 cm, heading 45°).
-SEED001_LINES = [(1.198264, math.radians(44.7984)), (0.120180, math.radians(-42.7858))]
-SEED001_POSE = (0.20, 0.30, math.radians(45.0))
-
-
-def seed001_walls() -> np.ndarray:
-    (r1, a1), (r2, a2) = SEED001_LINES
-    corner = np.linalg.solve([[math.cos(a1), math.sin(a1)], [math.cos(a2), math.sin(a2)]], [r1, r2])
-    on_y_axis = (0.0, r1 / math.sin(a1))    # line 1 meets x = 0
-    on_x_axis = (r2 / math.cos(a2), 0.0)    # line 2 meets y = 0
-    return np.array([[*on_x_axis, *corner], [*corner, *on_y_axis]])
+# Seed 001 ch. 5 extracts walls from a 180° laser in 0.5° steps; here that laser and each world's
+# own (cairn.bench.worlds: range noise growing with range, dropouts, mixed pixels at depth edges,
+# stray returns, glass) scan exact-truth floor plans from poses along a drive, and every segment
+# is compared with the plan's walls, not with numbers the test was built from.
+SEED001_LASER = LaserSpec("seed001-180deg", n_beams=361, increment_rad=math.radians(0.5), max_range_m=8.0,
+                          range_sigma_m=0.01, dropout=0.005)
+WORLD_CASES = {   # world, laser (None: the world's), poses' stride along its first drive, limits
+    "office": ("office", None, 8, dict(off_wall=0.01, median_cm=0.6, recall=0.98)),
+    "warehouse": ("warehouse", None, 10, dict(off_wall=0.035, median_cm=1.3, recall=0.98)),
+    "home": ("home", None, 2, dict(off_wall=0.03, median_cm=1.0, recall=0.92)),
+    "home-seed001-laser": ("home", SEED001_LASER, 2, dict(off_wall=0.02, median_cm=0.5, recall=0.93)),
+}
+OFF_WALL_M = 0.05          # a segment is off the plan when any point along it is this far from every wall
+SEEN_RETURNS = 15          # a wall with this many returns within 3 cm of it in a scan is in plain sight
 
 
-@pytest.mark.parametrize("params", [ExtractionParams(),
-                                    ExtractionParams(cluster_min_gap_m=0.30, split_distance_m=0.50)],
-                         ids=["defaults", "seed-thresholds"])
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_seed001_two_line_scene_reproduces_the_reported_fits(params, seed):
-    segs = scan_segments(seed001_walls(), SEED001_POSE, np.random.default_rng(seed), n_beams=360,
-                         fov_rad=math.pi, params=params)
-    in_map = [transform_segment(s, SEED001_POSE) for s in segs]
-    assert len(in_map) == 2
-    for rho, alpha in SEED001_LINES:
-        best = min((line_error(s, rho, alpha) for s in in_map), key=lambda e: e[0] + e[1])
-        assert best[0] < RHO_TOL_M and best[1] < ALPHA_TOL_RAD, (rho, math.degrees(alpha), best)
+def world_scan_segments(world, laser, stride: int):
+    """Per pose along the world's first drive: (laser2map, returns in the map frame, segments in the map frame)."""
+    base2laser = np.asarray(world.base2laser, float)
+    rng = np.random.default_rng(3)
+    params = ExtractionParams(range_sigma_m=laser.range_sigma_m)
+    for pose in drive_poses(next(iter(world.drives.values())), world.motion)[::stride]:
+        laser2map = compose(pose, base2laser)
+        scan = simulate_world_scan(world.geometry, laser, laser2map, 0.0, rng)
+        segs = extract_segments(scan.points(), scan.ranges[scan.valid], scan.angle_increment, params)
+        yield transform_points(laser2map, scan.points()), [transform_segment(s, laser2map) for s in segs]
+
+
+@pytest.mark.parametrize("case", sorted(WORLD_CASES))
+def test_segments_of_ray_cast_scans_lie_on_the_plans_walls_and_find_the_walls_in_sight(case):
+    world_name, laser, stride, limits = WORLD_CASES[case]
+    world = get_world(world_name)
+    scans = list(world_scan_segments(world, laser or world.laser, stride))
+    # One nearest-wall query for everything: 11 points along each segment's line (ρ, α) between its
+    # ends, then every return
+    t = np.linspace(0.0, 1.0, 11)[:, None]
+    ends = [s.endpoints - np.outer(s.endpoints @ s.normal - s.rho, s.normal) for _, segs in scans for s in segs]
+    samples = [a + t * (b - a) for a, b in ends]
+    n_samples = 11 * len(samples)
+    d, index = nearest_primitive(world.geometry, np.concatenate(samples + [r for r, _ in scans]))
+    # Precision: how far each segment strays from the plan along its whole length
+    worst = d[:n_samples].reshape(-1, 11).max(axis=1)
+    # Recall: every wall in plain sight has a segment along it (its line within 2°, its ends within 5 cm)
+    walls = world.geometry.segments
+    seen = found = 0
+    at = n_samples
+    for returns, segs in scans:
+        dr, ir = d[at:at + len(returns)], index[at:at + len(returns)]
+        at += len(returns)
+        counts = np.bincount(ir[(dr < 0.03) & (ir < len(walls))], minlength=len(walls))
+        for w in np.flatnonzero(counts >= SEEN_RETURNS):
+            a, b = walls[w, :2], walls[w, 2:]
+            normal = np.array([a[1] - b[1], b[0] - a[0]]) / np.hypot(*(b - a))
+            seen += 1
+            found += any(abs(s.normal @ normal) > math.cos(math.radians(2.0))
+                         and np.all(np.abs((s.endpoints - a) @ normal) < 0.05) for s in segs)
+    off_wall = float(np.mean(worst > OFF_WALL_M))
+    print(f"{case}: {len(worst)} segments, {off_wall:.2%} off the plan, median {np.median(worst) * 100:.2f} cm; "
+          f"{found} of {seen} walls in sight found")
+    assert len(worst) > 80 and seen > 80, (len(worst), seen)
+    assert off_wall <= limits["off_wall"], f"{case}: {off_wall:.1%} of {len(worst)} segments off the plan"
+    assert np.median(worst) * 100 <= limits["median_cm"], f"{case}: median {np.median(worst) * 100:.2f} cm"
+    assert found / seen >= limits["recall"], f"{case}: {found} of {seen} walls in sight found"
 
 
 # -- fits ---------------------------------------------------------------------------------
