@@ -48,10 +48,28 @@ def test_panoramic_scans_are_matched_by_x1smsm():
     scan = panoramic_scans(walls, [truth], [0.0], rng)[0]
     lmap = LocalisationMap(floor_grid(walls))
     t0 = time.perf_counter()
-    m = match_scan(lmap, scan, np.zeros(3), truth + np.array([0.15, -0.1, 0.3]), localisation_config().localisation)
+    m = match_scan(lmap, scan, np.zeros(3), truth + np.array([0.15, -0.1, 0.3]),
+                   localisation_config(matcher="x1smsm").localisation)
     assert time.perf_counter() - t0 < 2.0
     assert m.matcher == "x1smsm" and m.usable, m.quality
     assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.05 and abs(m.pose[2] - truth[2]) < math.radians(1.5), m.pose
+
+
+def test_auto_matches_panoramic_scans_by_icp_and_by_x1smsm_where_icp_cannot():
+    walls = l_shaped_floor().walls
+    truth = np.array([3.0, 5.0, 0.4])
+    scan = panoramic_scans(walls, [truth], [0.0], np.random.default_rng(1))[0]
+    lmap = LocalisationMap(floor_grid(walls))
+    auto = localisation_config().localisation
+    near = match_scan(lmap, scan, np.zeros(3), truth + np.array([0.15, -0.1, 0.3]), auto)
+    assert near.matcher == "icp" and near.usable, near.quality
+    assert np.hypot(*(near.pose[:2] - truth[:2])) < 0.05 and abs(near.pose[2] - truth[2]) < math.radians(1.0)
+    # ICP cannot be used when the scan is no longer what the map holds at the guess
+    strict = localisation_config(min_inlier_ratio=0.999).localisation
+    assert not match_scan(lmap, scan, np.zeros(3), truth, localisation_config(min_inlier_ratio=0.999, matcher="icp").localisation).usable
+    far = match_scan(lmap, scan, np.zeros(3), truth + np.array([0.15, -0.1, 0.3]), strict)
+    assert far.matcher == "x1smsm" and far.usable, far.quality
+    assert np.hypot(*(far.pose[:2] - truth[:2])) < 0.05
 
 
 def test_global_localisation_without_a_hypothesis():
@@ -62,6 +80,30 @@ def test_global_localisation_without_a_hypothesis():
     m = localise_globally(lmap, scan, np.zeros(3), localisation_config(global_spacing_m=1.0,
                                                                         global_headings=1).localisation)
     assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.1 and abs(m.pose[2] - truth[2]) < math.radians(2), m.pose
+
+
+def test_without_a_fix_global_localisation_is_tried_again_and_the_robot_found_later():
+    """A robot started blind (its first scans see almost nothing: a door, a person in front of the
+    laser) is not left at the best guess of a bad scan: it searches again until a scan fixes it."""
+    walls = l_shaped_floor().walls
+    truth = np.array([[9.0, 5.0, -1.0]] * 12)                       # room B, standing still
+    rng = np.random.default_rng(4)
+    scans = panoramic_scans(walls, truth, np.arange(12.0), rng)
+    for k in range(6):                                               # the first six blinded
+        ranges = np.full_like(scans[k].ranges, scans[k].range_max)
+        ranges[:12] = 0.4
+        scans[k] = type(scans[k])(**{**scans[k].__dict__, "ranges": ranges})
+    lmap = LocalisationMap(floor_grid(walls))
+    pipeline = LocalisationPipeline(localisation_config(global_spacing_m=1.0, global_headings=4,
+                                                        global_retry_scans=3), lmap)
+    for k, scan in enumerate(scans):
+        pipeline.add_odometry(float(k), np.zeros(3))
+        pipeline.add_scan(scan)
+    status = pipeline.status()["localisation"]
+    assert status["searching"] is False and status["global_fix_scan"] in (6, 7, 8), status
+    assert status["global_localisations"] == 1 + status["global_fix_scan"] // 3, status
+    pose = pipeline.snapshot().poses[-1]
+    assert np.hypot(*(pose[:2] - truth[0, :2])) < 0.1 and abs(pose[2] - truth[0, 2]) < math.radians(2), pose
 
 
 def test_icp_match_of_a_180_degree_scan_has_a_covariance():

@@ -53,6 +53,14 @@ def _bench_x1smsm_command(args: argparse.Namespace) -> int:
 
 
 def _bench_localise_command(args: argparse.Namespace) -> int:
+    if args.worlds is not None:
+        from cairn.bench.world_localise import bench_world_localise
+
+        report = bench_world_localise(worlds=args.worlds or None, level=args.level, seeds=args.seeds,
+                                      out_dir=Path(args.out or tempfile.mkdtemp(prefix="cairn-bench-localise-")),
+                                      jobs=args.jobs, emit=lambda line: print(line, flush=True))
+        print(json.dumps({"settings": report["settings"], "summary": report["summary"]}))
+        return 0
     from cairn.bench.localise import bench_localise
 
     report = bench_localise(shared=args.shared, building=args.building, level=args.level, seed=args.seed,
@@ -196,11 +204,15 @@ def add_bench_commands(commands) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.set_defaults(run=_bench_x1smsm_command)
     p = benches.add_parser(
-        "localise", help="map a shared log, then localise a replay of it in that map",
+        "localise", help="map a shared log (or a world's drive), then localise in that map",
         description="Makes the noisy log with SHARED/bench/noisy_odometry.py, replays it through a mapping pipeline, "
                     "writes its map as PGM + YAML, replays the log again through a localisation pipeline in that "
                     "map (initial pose: the log's first odometry pose, the map's frame) and scores both "
-                    "trajectories with score.py. Prints the figures and last one JSON object.")
+                    "trajectories with score.py. Prints the figures and last one JSON object. With --worlds: "
+                    "in each exact-truth world, map its revisiting drive, then localise its other drive (other "
+                    "scans, furniture moved where the world has any) in that map against the truth, once told "
+                    "its start pose (tracking) and once not (global localisation: the time to first fix); a row "
+                    "per run, a summary per world, last one JSON object.")
     p.add_argument("--shared", default=None, metavar="PATH", help="the shared folder (default: ../shared)")
     p.add_argument("--building", default="intel", choices=("intel", "aces"))
     p.add_argument("--level", default="medium", choices=("low", "medium", "high"))
@@ -209,6 +221,12 @@ def add_bench_commands(commands) -> None:
                    help="logs, maps and TUM files (default: a new temporary folder)")
     p.add_argument("--mapping-config", default=None, metavar="JSON_OR_PATH",
                    help="the mapping session's config, JSON or file (default: the defaults)")
+    p.add_argument("--worlds", type=name_list, nargs="?", const=[], default=None, metavar="W,W",
+                   help="the exact-truth worlds instead of a shared log (no value: all six)")
+    p.add_argument("--seeds", type=int_list, default=[1, 2, 3, 4, 5], metavar="S,S",
+                   help="with --worlds (default 1,2,3,4,5)")
+    p.add_argument("--jobs", type=positive_int, default=1, metavar="N",
+                   help="with --worlds: runs in parallel processes (default 1); times to fix mean most with 1")
     p.set_defaults(run=_bench_localise_command)
     p = benches.add_parser(
         "corridors", help="bare simulated corridors: ATE against the truth",

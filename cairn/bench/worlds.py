@@ -89,10 +89,12 @@ HOME_12M = LaserSpec("360deg-12m", n_beams=360, increment_rad=1 * DEG, max_range
 
 # -- the worlds ---------------------------------------------------------------------------
 
-def office() -> World:
+def office(rearranged: bool = False) -> World:
     """An office floor, 48 x 30 m: rooms round the outside off a ring corridor (2 m), two core blocks
-    split by a cross corridor, so the corridors make two small loops and a large one."""
+    split by a cross corridor, so the corridors make two small loops and a large one. ``rearranged``:
+    another day, the meeting table, the open-plan desks, two rooms' desks and the plant moved."""
     door = 0.9
+    dx = 0.6 if rearranged else 0.0
     s = []
     s += rect(0, 0, 48, 30)
     # Ring corridor's outer side: the rooms' corridor walls, a door per room
@@ -115,7 +117,7 @@ def office() -> World:
     glass = [[23, 12, 23, 15], [23, 15, 23, 18]]
     s += wall((12, 6), (12, 24), [(3.0, door), (14.0, door)])
     s += wall((12, 15), (23, 15), [(5.5, door)])
-    s += rect(15, 17, 19, 18.5)                                    # meeting table (solid base)
+    s += rect(15 + dx, 17, 19 + dx, 18.5)                          # meeting table (solid base)
     # East core block (25-42, 6-24): an open-plan office with desks, a glass lab front on the south
     s += [[25, 6, 28, 6]] + wall((34, 6), (42, 6), [(3.0, 1.2)])
     glass += [[28, 6, 31, 6], [31, 6, 34, 6]]
@@ -124,11 +126,13 @@ def office() -> World:
     s += wall((42, 6), (42, 24), [(6.0, door)])
     s += [[25, 12, 34, 12], [34, 12, 34, 6.0]]                     # the lab (25-34, 6-12)
     s += rect(27, 8, 32, 9)                                        # lab bench
-    s += rect(29, 15, 33, 16.2) + rect(35, 15, 39, 16.2) + rect(29, 19.5, 33, 20.7) + rect(35, 19.5, 39, 20.7)
+    s += rect(29, 15 + dx, 33, 16.2 + dx) + rect(35, 15, 39, 16.2) + rect(29 - dx, 19.5, 33 - dx, 20.7) \
+        + rect(35, 19.5 - dx, 39, 20.7 - dx)                         # open-plan desks
     s += rect(40.5, 14, 41.5, 22)                                  # filing cabinets
-    s += rect(7, 1, 10, 1.8) + rect(12, 0.4, 14.8, 1.2)            # desks in two south rooms
+    s += rect(7 + dx, 1, 10 + dx, 1.8) + rect(12, 0.4 + dx, 14.8, 1.2 + dx)   # desks in two south rooms
     s += rect(0.4, 11, 1.4, 14)                                    # a west room's cupboard
-    geometry = Geometry.build(s, circles=[[36.5, 10.0, 0.25]], glass_segments=glass)   # a plant in the open plan
+    plant = [[38.0, 9.0, 0.25]] if rearranged else [[36.5, 10.0, 0.25]]     # a plant in the open plan
+    geometry = Geometry.build(s, circles=plant, glass_segments=glass)
     drives = {
         "loops": Drive("loops", _route(
             (5, 5), (13, 5), (13, 2.2), (13, 5), (24, 5), (24, 25), (5, 25), (5, 5),          # west loop
@@ -298,22 +302,25 @@ def warehouse() -> World:
     return World("warehouse", "warehouse of long parallel racks", geometry, INDOOR_30M, drives, size_m=(52, 40))
 
 
-def home() -> World:
+def home(rearranged: bool = False) -> World:
     """A small home, 11 x 8 m: living room, open kitchen, two bedrooms and a bathroom off it; sofa,
-    tables and chairs (legs), beds, cupboards, a plant; a glass patio door."""
+    tables and chairs (legs), beds, cupboards, a plant; a glass patio door. ``rearranged``: another
+    day, the armchair, the coffee table, the plant and the dining chairs moved."""
     door = 0.8
+    d = 0.3 if rearranged else 0.0
     s = wall((0, 0), (11, 0), [(2.5, 2.0)]) + [[11, 0, 11, 8], [11, 8, 0, 8], [0, 8, 0, 0]]
     glass = [[1.5, 0, 3.5, 0]]
     s += wall((0, 5), (11, 5), [(2.5, door), (5.0, door), (8.5, door)])
     s += [[4, 5, 4, 8], [6, 5, 6, 8], [6.5, 0, 6.5, 3.2]]
     # Living room
-    s += rect(0.2, 1.0, 1.1, 3.2) + rect(6.0, 0.8, 6.4, 2.6) + rect(4.3, 0.3, 5.1, 1.0)      # sofa, TV stand, armchair
-    circles = legs(1.8, 1.6, 2.8, 2.4, 0.025) + [[0.5, 4.5, 0.25], [3.2, 4.75, 0.12]]        # coffee table, plant, lamp
+    s += rect(0.2, 1.0, 1.1, 3.2) + rect(6.0, 0.8, 6.4, 2.6) + rect(4.3 + 2 * d, 0.3, 5.1 + 2 * d, 1.0)   # sofa, TV, armchair
+    circles = legs(1.8 + d, 1.6 + d, 2.8 + d, 2.4 + d, 0.025) + [[0.5 + 2 * d, 4.5, 0.25], [3.2, 4.75, 0.12]]   # coffee table, plant, lamp
     # Kitchen: counters, fridge, dining table and four chairs
     s += rect(7.0, 0.0, 11.0, 0.6) + rect(10.4, 0.6, 11.0, 3.0) + rect(10.3, 3.3, 11.0, 4.0)
     circles += legs(7.6, 2.0, 9.0, 2.9, 0.03)
     for x0 in (7.7, 8.5):
-        circles += legs(x0, 1.45, x0 + 0.4, 1.85, 0.015) + legs(x0, 3.05, x0 + 0.4, 3.45, 0.015)
+        circles += legs(x0 + d / 2, 1.45 - d, x0 + 0.4 + d / 2, 1.85 - d, 0.015) \
+            + legs(x0 - d / 2, 3.05 + d / 2, x0 + 0.4 - d / 2, 3.45 + d / 2, 0.015)   # chairs pulled out
     # Bedroom 1, bathroom, bedroom 2
     s += rect(0.3, 6.0, 1.9, 8.0) + rect(3.4, 6.5, 4.0, 7.9) + rect(2.0, 7.5, 2.4, 7.9)
     s += rect(4.0, 7.2, 6.0, 8.0) + rect(5.5, 5.8, 6.0, 6.4)
@@ -337,12 +344,19 @@ BUILDERS = {"office": office, "hall": hall, "corridor": corridor, "campus": camp
             "home": home}
 
 
+# Worlds whose furniture moves between days (``get_world(name, rearranged=True)``)
+REARRANGEABLE = ("office", "home")
+
+
 @lru_cache(maxsize=None)
-def get_world(name: str) -> World:
-    """The world called ``name`` (built once per process)."""
+def get_world(name: str, rearranged: bool = False) -> World:
+    """The world called ``name`` (built once per process); ``rearranged``: as it is another day, its
+    furniture moved (the same as the plan for worlds without furniture, see ``REARRANGEABLE``)."""
     if name not in BUILDERS:
         raise WorldError(f"unknown world {name!r} (have: {', '.join(BUILDERS)})")
-    return BUILDERS[name]()
+    if rearranged and name not in REARRANGEABLE:
+        return get_world(name)
+    return BUILDERS[name](rearranged=True) if rearranged else BUILDERS[name]()
 
 
-__all__ = ["BUILDERS", "get_world", "office", "hall", "corridor", "campus", "warehouse", "home"]
+__all__ = ["BUILDERS", "REARRANGEABLE", "get_world", "office", "hall", "corridor", "campus", "warehouse", "home"]

@@ -432,7 +432,14 @@ def rank_hypotheses(ranges, angles_rad, map_scan_fn: MapScanFn, hypotheses, max_
 def global_localise(ranges, angles_rad, map_scan_fn: MapScanFn, hypotheses, params: X1smsmParams = X1smsmParams(),
                     *, top: int = 5, seen=None, inside_fn: InsideFn | None = None) -> X1smsmResult:
     """Seed 004 §8: rank hypotheses by CAER, register the ``top`` best with X1SMSM, keep the least CAER."""
+    return register_hypotheses(ranges, angles_rad, map_scan_fn, hypotheses, params, top=top, seen=seen,
+                               inside_fn=inside_fn)[0]
+
+
+def register_hypotheses(ranges, angles_rad, map_scan_fn: MapScanFn, hypotheses, params: X1smsmParams = X1smsmParams(),
+                        *, top: int = 5, seen=None, inside_fn: InsideFn | None = None) -> list[X1smsmResult]:
+    """The ``top`` hypotheses of least CAER, each registered by X1SMSM; least CAER first."""
     ranked, _ = rank_hypotheses(ranges, angles_rad, map_scan_fn, hypotheses, params.max_range_m, seen=seen)
     results = [x1smsm_match(ranges, angles_rad, map_scan_fn, h, params, seen=seen, inside_fn=inside_fn,
                             rng=np.random.default_rng(i)) for i, h in enumerate(ranked[:top])]
-    return min(results, key=lambda r: r.caer_m)
+    return sorted(results, key=lambda r: r.caer_m)

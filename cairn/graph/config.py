@@ -356,6 +356,12 @@ class LocalisationConfig(_Strict):
     global_spacing_m: float = Field(0.5, gt=0, description="hypothesis grid of global localisation")
     global_headings: int = Field(8, ge=1, le=64, description="headings per hypothesis position")
     global_top: int = Field(5, ge=1, le=50, description="best-CAER hypotheses registered by X1SMSM")
+    global_fix_inlier_ratio: float = Field(
+        0.5, gt=0, le=1, description="a global localisation is a fix when ICP explains at least this share of the "
+                                     "scan's returns at the pose found (X1SMSM alone: when it converged)")
+    global_retry_scans: int = Field(
+        5, ge=1, description="until a fix, global localisation is tried again every this many scans, the robot "
+                             "meanwhile carried by odometry from the best guess")
     max_global_rays: float = Field(
         3e7, gt=0, description="budget of map-scan rays of one global localisation (about 1 s of a core per 1e6); "
                                "over it the hypothesis grid gets coarser")

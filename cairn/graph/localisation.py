@@ -37,7 +37,7 @@ from cairn.frontends.odometry import AlphaNoise, increment_with_covariance
 from cairn.frontends.pose2d import compose, compose_jacobians, invert, wrap_angle
 from cairn.frontends.scan import LaserScan, voxel_downsample
 from cairn.frontends.submap import OrientedScan, assemble_reference, orient_scan
-from cairn.frontends.x1smsm import X1smsmParams, close_scan, global_localise, x1smsm_match
+from cairn.frontends.x1smsm import X1smsmParams, close_scan, register_hypotheses, x1smsm_match
 from cairn.graph.config import LocalisationConfig, LocalisationMatcher, SessionConfig
 from cairn.graph.errors import GraphError
 from cairn.graph.local_matching import inverse_psd
@@ -74,12 +74,24 @@ def is_panoramic(scan: LaserScan) -> bool:
 
 def match_scan(lmap: LocalisationMap, scan: LaserScan, base2laser: np.ndarray, guess: np.ndarray,
                cfg: LocalisationConfig, guess_sigma_m: float | None = None) -> MapMatch:
-    """Match one scan against the map from the base pose ``guess`` (3,), map frame."""
-    use_x1 = cfg.matcher is LocalisationMatcher.x1smsm or (cfg.matcher is LocalisationMatcher.auto
-                                                            and is_panoramic(scan))
-    if use_x1:
+    """Match one scan against the map from the base pose ``guess`` (3,), map frame.
+
+    ``auto``: ICP, and X1SMSM for a panoramic scan ICP could not match. X1SMSM compares ranges
+    beam by beam, so where beams pass through glass or meet furniture the map does not have, it
+    does not converge (the home world, cairn.bench.worlds: none of 59 scans), and it costs about a
+    hundred ICP matches; ICP's nearest-wall residuals only lose those beams as outliers.
+    """
+    if cfg.matcher is LocalisationMatcher.x1smsm:
         return _match_x1smsm(lmap, scan, base2laser, guess, cfg, guess_sigma_m)
-    return _match_icp(lmap, scan, base2laser, guess, cfg)
+    try:
+        m = _match_icp(lmap, scan, base2laser, guess, cfg)
+    except CairnError:
+        if cfg.matcher is LocalisationMatcher.icp or not is_panoramic(scan):
+            raise
+        m = None
+    if m is not None and (m.usable or cfg.matcher is LocalisationMatcher.icp or not is_panoramic(scan)):
+        return m
+    return _match_x1smsm(lmap, scan, base2laser, guess, cfg, guess_sigma_m)
 
 
 def _scan_points_base(scan: LaserScan, base2laser: np.ndarray) -> np.ndarray:
@@ -147,6 +159,9 @@ REGISTRATION_MAP_SCANS = 6400
 def localise_globally(lmap: LocalisationMap, scan: LaserScan, base2laser: np.ndarray,
                       cfg: LocalisationConfig) -> MapMatch:
     """Seed 004 §8: hypotheses over free space ranked by CAER, the best registered by X1SMSM, then ICP."""
+    returns, needed = int(scan.valid.sum()), _icp_params(cfg).min_inliers
+    if returns < needed:
+        raise LocalisationFailed(f"the scan has {returns} returns; global localisation needs {needed}")
     ranges, angles, seen, max_range = _x1_inputs(scan)
     spacing = cfg.global_spacing_m
     hyps = lmap.hypotheses(spacing, cfg.global_headings)
@@ -160,13 +175,24 @@ def localise_globally(lmap: LocalisationMap, scan: LaserScan, base2laser: np.nda
         raise LocalisationFailed("the map has no free cell clear of walls to put a hypothesis on")
     # Hypotheses are laser poses; registration may move each by about the grid spacing
     params = _x1_params(lmap, cfg, max_range, spacing)
-    res = global_localise(ranges, angles, lmap.map_scan_function(max_range), hyps, params, top=cfg.global_top,
-                          seen=seen, inside_fn=lmap.inside)
-    found = _from_x1(res, base2laser, cfg)
-    if cfg.matcher is LocalisationMatcher.x1smsm or (cfg.matcher is LocalisationMatcher.auto and is_panoramic(scan)):
-        return found
-    refined = _match_icp(lmap, scan, base2laser, found.pose, cfg)
-    return refined if refined.usable else found
+    registered = register_hypotheses(ranges, angles, lmap.map_scan_function(max_range), hyps, params,
+                                     top=cfg.global_top, seen=seen, inside_fn=lmap.inside)
+    found = [_from_x1(res, base2laser, cfg) for res in registered]
+    if cfg.matcher is LocalisationMatcher.x1smsm:
+        return found[0]
+    # Each registered hypothesis refined by ICP; the best usable ICP match wins (where glass or moved
+    # furniture spoil the ranges the least CAER is not always the place), else the least CAER
+    refined = []
+    for f in found:
+        try:
+            m = _match_icp(lmap, scan, base2laser, f.pose, cfg)
+        except CairnError:
+            continue
+        if m.usable:
+            refined.append(m)
+    if refined:
+        return max(refined, key=lambda m: (m.quality["inlier_ratio"], -m.quality["rmse_m"]))
+    return found[0]
 
 
 def kalman_fuse(x_pred, p_pred, z, r) -> tuple[np.ndarray, np.ndarray, float]:
@@ -193,6 +219,7 @@ class _Counters:
     match_failures: int = 0
     spots_ignored: int = 0
     global_localisations: int = 0
+    global_fix_scan: int | None = None   # the scan (0-based) whose global localisation was a fix
     timings_s: dict = field(default_factory=lambda: {"matching": 0.0})
 
 
@@ -222,6 +249,8 @@ class LocalisationPipeline:
         self._kf_points: list[np.ndarray] = []
         self._last_quality: dict = {}
         self._version = 0
+        self._searching = False         # global localisation has not found a certain fix yet
+        self._searched_at = 0           # scans processed when it was last tried
         self.counters = _Counters()
 
     # ------------------------------------------------------------------ input
@@ -250,6 +279,8 @@ class LocalisationPipeline:
                                self._base2laser, VOXEL_M) if self.cfg.scan_to_scan else None)
         if self._x is None:
             self._start(scan)
+        elif self._searching and self.counters.scans_processed - self._searched_at >= self.cfg.global_retry_scans:
+            self._start(scan)
         else:
             # Predict with the increment since the last scan (seed 000 eqs. 10-11)
             delta, q = increment_with_covariance(*self._last_odom, odom, odom_unc, self._noise)
@@ -257,7 +288,10 @@ class LocalisationPipeline:
             j1, j2 = compose_jacobians(self._x, delta)
             x_pred = compose(self._x, delta)
             p_pred = j1 @ self._p @ j1.T + j2 @ q @ j2.T
-            self._x, self._p = self._correct(scan, x_pred, p_pred)
+            if self._searching:     # no fix yet: odometry alone until the next global try
+                self._x = x_pred
+            else:
+                self._x, self._p = self._correct(scan, x_pred, p_pred)
         self.counters.timings_s["matching"] += time.perf_counter() - t0
         self._last_odom = (np.asarray(odom, float), odom_unc)
         self._last_scan = current
@@ -291,15 +325,26 @@ class LocalisationPipeline:
             self._x, self._p = self._correct(scan, x0, p0)
             return
         self.counters.global_localisations += 1
+        self._searching, self._searched_at = True, self.counters.scans_processed
         try:
             found = localise_globally(self.map, scan, self._base2laser, cfg)
         except CairnError as exc:
             log.warning("global localisation failed: %s", exc)
             self.counters.match_failures += 1
-            self._x, self._p = np.zeros(3), np.diag([1e4, 1e4, math.pi ** 2])
+            if self._x is None:
+                self._x, self._p = np.zeros(3), np.diag([1e4, 1e4, math.pi ** 2])
             return
         self._last_quality = {"matcher": found.matcher, **found.quality}
         self._x, self._p = found.pose, found.covariance
+        fixed = (found.quality.get("inlier_ratio", 0.0) >= cfg.global_fix_inlier_ratio if found.matcher == "icp"
+                 else found.usable)
+        if fixed:
+            self._searching = False
+            self.counters.global_fix_scan = self.counters.scans_processed
+        else:
+            # Not certain: carried by odometry from the best guess, with an uncertainty that no map
+            # match will be gated against, until the next try
+            self._p = np.diag([1e4, 1e4, math.pi ** 2])
 
     def _correct(self, scan: LaserScan, x_pred: np.ndarray, p_pred: np.ndarray):
         """Match the scan from the prediction and fuse it if it is good and consistent."""
@@ -350,6 +395,7 @@ class LocalisationPipeline:
             "localisation": {"scan_matches": c.scan_matches, "matches_used": c.matches_used,
                              "matches_poor": c.matches_poor, "matches_gated": c.matches_gated,
                              "match_failures": c.match_failures, "global_localisations": c.global_localisations,
+                             "global_fix_scan": c.global_fix_scan, "searching": self._searching,
                              "last_match": self._last_quality},
             "spots_ignored": c.spots_ignored,
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
