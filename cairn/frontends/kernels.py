@@ -23,6 +23,7 @@ def load_kernels() -> float:
     from cairn.frontends.icp import match
     from cairn.frontends.lines import extract_segments, fit_line, line_covariance, normalise_line
     from cairn.frontends.point_grid import PointGrid
+    from cairn.frontends.raycast import GridMap
     from cairn.frontends.submap import assemble_reference, merged_reference, orient_scan
 
     log.info("loading compiled kernels (the first start after an install compiles them, about a minute)")
@@ -47,6 +48,9 @@ def load_kernels() -> float:
     line_covariance(points[:20], rho, alpha, 0.01)
     info = np.diag([100.0, 100.0, 1000.0])
     covariance_intersection(np.zeros(3), info, np.full(3, 0.01), 0.5 * info)
+    walls = np.ones((20, 20), bool)
+    walls[1:-1, 1:-1] = False
+    GridMap(walls, np.zeros(2), 0.1).cast(np.array([1.0, 1.0, 0.0]), angles, 5.0)
     seconds = time.perf_counter() - t0
     log.info("compiled kernels loaded", extra={"seconds": round(seconds, 3)})
     return seconds

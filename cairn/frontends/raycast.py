@@ -9,8 +9,8 @@ Two map representations share one call, ``cast(poses, angles_rad, max_range_m)``
 * :class:`GridMap` — an occupancy grid (boolean occupied mask, or occupancy
   probabilities and a threshold). Rays are sphere-traced through a distance
   transform of the occupied cells: every step jumps the free distance known to be
-  empty around the current cell, all rays together, and the hit is placed where the
-  ray enters the first occupied cell.
+  empty around the current cell (a compiled loop over the rays), and the hit is placed
+  where the ray enters the first occupied cell.
 
 Beams that meet nothing within the sensor's maximum range report ``max_range_m``
 and are flagged ``hit = False``; a map-scan thereby carries the real sensor's upper
@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from scipy.ndimage import distance_transform_edt
 
 from cairn.frontends.errors import FrontendError
@@ -171,6 +172,7 @@ class GridMap:
     resolution_m: float
     min_step: float = 0.5
     _free_m: np.ndarray = field(init=False, repr=False)
+    _free_cells: np.ndarray = field(init=False, repr=False)     # the same, in cells
 
     def __post_init__(self):
         occ = np.asarray(self.occupied, dtype=bool)
@@ -191,6 +193,7 @@ class GridMap:
         else:
             free = np.full(occ.shape, np.inf)
         object.__setattr__(self, "_free_m", free.astype(np.float32))
+        object.__setattr__(self, "_free_cells", self._free_m / self.resolution_m)
 
     @staticmethod
     def from_probability(probability, origin_xy, resolution_m: float, threshold: float = 0.5,
@@ -210,47 +213,47 @@ class GridMap:
         # Ray origins in cell units
         ox = np.repeat((p[:, 0] - self.origin_xy[0]) / res, n)
         oy = np.repeat((p[:, 1] - self.origin_xy[1]) / res, n)
-        t_lo, t_hi = _slab(ox, oy, dx, dy, 0.0, float(w), 0.0, float(h))          # cells
-        t_hi = np.minimum(t_hi, max_range_m / res)
-        t = np.where(t_lo > 0.0, t_lo + 1e-9, 0.0)        # a ray from outside starts just inside
-        occ, free = self.occupied, self._free_m / res
-        active = np.flatnonzero(t <= t_hi)
-        t_prev = t.copy()
-        struck_cells = np.full((k * n, 2), -1, dtype=np.int64)
-        while active.size:
-            # March every live ray by the empty radius around its cell
-            ta = t[active]
-            cx = np.floor(ox[active] + ta * dx[active]).astype(np.int64)
-            cy = np.floor(oy[active] + ta * dy[active]).astype(np.int64)
-            inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h) & (ta <= t_hi[active])
-            cx, cy, active = cx[inside], cy[inside], active[inside]
-            struck = occ[cy, cx]
-            struck_cells[active[struck]] = np.column_stack([cx[struck], cy[struck]])
-            go = ~struck
-            active = active[go]
-            t_prev[active] = t[active]
-            t[active] += np.maximum(free[cy[go], cx[go]], self.min_step)
-        # Place each hit where its ray enters the struck cell
-        i = np.flatnonzero(struck_cells[:, 0] >= 0)
-        result = np.full(k * n, np.inf)
-        cx, cy = struck_cells[i, 0], struck_cells[i, 1]
-        t_in, _ = _slab(ox[i], oy[i], dx[i], dy[i], cx, cx + 1.0, cy, cy + 1.0)
-        result[i] = np.minimum(np.maximum(t_in, t_prev[i]), t[i])
+        result = np.empty(k * n)
+        _cast_rays(ox, oy, dx, dy, float(w), float(h), max_range_m / res, self.occupied, self._free_cells,
+                   np.float32(self.min_step), result)
         return _finish(result * res, max_range_m, (k, n), single)
 
 
-def _slab(ox, oy, dx, dy, x0, x1, y0, y1):
-    """Entry and exit distances of rays o + t d through the boxes [x0, x1] × [y0, y1] (slab method)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_x = np.where(np.abs(dx) > 1e-15, 1.0 / dx, np.inf)
-        inv_y = np.where(np.abs(dy) > 1e-15, 1.0 / dy, np.inf)
-        ax, bx = (x0 - ox) * inv_x, (x1 - ox) * inv_x
-        ay, by = (y0 - oy) * inv_y, (y1 - oy) * inv_y
-    # a ray parallel to a slab is inside it everywhere or nowhere
-    ax = np.where(np.isnan(ax), -np.inf, ax)
-    bx = np.where(np.isnan(bx), np.inf, bx)
-    ay = np.where(np.isnan(ay), -np.inf, ay)
-    by = np.where(np.isnan(by), np.inf, by)
-    t_in = np.maximum(np.minimum(ax, bx), np.minimum(ay, by))
-    t_out = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
-    return t_in, t_out
+@njit(cache=True, nogil=True)
+def _slab_1(ox, oy, dx, dy, x0, x1, y0, y1):
+    """Entry and exit distances of the ray o + t d through the box [x0, x1] × [y0, y1] (slab method);
+    a ray parallel to a slab is inside it everywhere or nowhere."""
+    inv_x = 1.0 / dx if abs(dx) > 1e-15 else np.inf
+    inv_y = 1.0 / dy if abs(dy) > 1e-15 else np.inf
+    ax, bx = (x0 - ox) * inv_x, (x1 - ox) * inv_x
+    ay, by = (y0 - oy) * inv_y, (y1 - oy) * inv_y
+    ax = -np.inf if math.isnan(ax) else ax
+    bx = np.inf if math.isnan(bx) else bx
+    ay = -np.inf if math.isnan(ay) else ay
+    by = np.inf if math.isnan(by) else by
+    return max(min(ax, bx), min(ay, by)), min(max(ax, bx), max(ay, by))
+
+
+@njit(cache=True, nogil=True)
+def _cast_rays(ox, oy, dx, dy, w, h, reach, occupied, free, min_step, result):
+    """Distance (cells) along each ray o + t d to where it enters the first occupied cell, inf if none
+    within ``reach``: into ``result``. A ray from outside the grid starts where it enters it; each
+    step jumps the empty radius ``free`` around the current cell (at least ``min_step``)."""
+    for r in range(ox.shape[0]):
+        t_lo, t_hi = _slab_1(ox[r], oy[r], dx[r], dy[r], 0.0, w, 0.0, h)
+        t_hi = min(t_hi, reach)
+        t = t_lo + 1e-9 if t_lo > 0.0 else 0.0
+        t_prev = t
+        result[r] = np.inf
+        while t <= t_hi:
+            cx = math.floor(ox[r] + t * dx[r])
+            cy = math.floor(oy[r] + t * dy[r])
+            if cx < 0 or cx >= w or cy < 0 or cy >= h:
+                break
+            i, j = np.int64(cy), np.int64(cx)
+            if occupied[i, j]:
+                t_in, _ = _slab_1(ox[r], oy[r], dx[r], dy[r], cx, cx + 1.0, cy, cy + 1.0)
+                result[r] = min(max(t_in, t_prev), t)     # where the ray enters the struck cell
+                break
+            t_prev = t
+            t += max(free[i, j], min_step)

@@ -363,7 +363,7 @@ class LocalisationConfig(_Strict):
         5, ge=1, description="until a fix, global localisation is tried again every this many scans, the robot "
                              "meanwhile carried by odometry from the best guess")
     max_global_rays: float = Field(
-        3e7, gt=0, description="budget of map-scan rays of one global localisation (about 1 s of a core per 1e6); "
+        3e7, gt=0, description="budget of map-scan rays of one global localisation (about 0.25 s of a core per 1e6); "
                                "over it the hypothesis grid gets coarser")
 
 
