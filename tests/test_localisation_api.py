@@ -174,23 +174,29 @@ def test_a_localize_scan_is_held_to_the_beam_limit(loc_server, room_session):
 
 
 def test_global_localisations_take_turns_on_their_own_limiter(loc_server, room_session):
-    results = {}
+    """Four global localisations at once: one runs, those that arrive while it does are turned away."""
+    results, go = [], threading.Barrier(5)
 
-    def first():
+    def ask():
         with loc_server.client(timeout=120) as c:
-            results["first"] = c.post(f"/v1/sessions/{room_session}/localize", json={"scan": room_scan()})
+            go.wait()
+            results.append(c.post(f"/v1/sessions/{room_session}/localize", json={"scan": room_scan()}))
 
-    worker = threading.Thread(target=first)
-    worker.start()
-    time.sleep(0.5)
+    workers = [threading.Thread(target=ask) for _ in range(4)]
+    for w in workers:
+        w.start()
     with loc_server.client() as c:
-        busy = c.post(f"/v1/sessions/{room_session}/localize", json={"scan": room_scan()})
-        assert busy.status_code == 503, busy.text
-        assert busy.json()["type"] == "/problems/localize-busy" and busy.headers["retry-after"]
+        go.wait()
+        time.sleep(0.05)
         # batch POSTs and reads are not held up meanwhile
         t0 = time.monotonic()
         assert c.get("/healthz").status_code == 200 and c.get("/v1/sessions").status_code == 200
         assert time.monotonic() - t0 < 1.0
-    worker.join(120)
-    assert results["first"].status_code == 200, results["first"].text   # (the square room is symmetric: a pose,
-    assert len(results["first"].json()["covariance"]) == 9                # not necessarily the true one)
+    for w in workers:
+        w.join(120)
+    codes = sorted(r.status_code for r in results)
+    assert codes[0] == 200 and codes[-1] == 503, codes
+    busy = next(r for r in results if r.status_code == 503)
+    assert busy.json()["type"] == "/problems/localize-busy" and busy.headers["retry-after"]
+    done = next(r for r in results if r.status_code == 200)   # (the square room is symmetric: a pose,
+    assert len(done.json()["covariance"]) == 9                # not necessarily the true one)
