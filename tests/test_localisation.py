@@ -106,6 +106,26 @@ def test_without_a_fix_global_localisation_is_tried_again_and_the_robot_found_la
     assert np.hypot(*(pose[:2] - truth[0, :2])) < 0.1 and abs(pose[2] - truth[0, 2]) < math.radians(2), pose
 
 
+def test_a_kidnapped_robot_is_taken_as_lost_and_found_again():
+    """Carried from room A to room B with the odometry standing still: its scans stop matching the
+    map where it believes it is, and after ``lost_after_scans`` of them it is searched for again."""
+    walls = l_shaped_floor().walls
+    truth = np.array([[3.0, 5.0, 0.4]] * 5 + [[9.0, 5.0, -1.0]] * 20)
+    scans = panoramic_scans(walls, truth, np.arange(25.0), np.random.default_rng(5))
+    lmap = LocalisationMap(floor_grid(walls))
+    pipeline = LocalisationPipeline(localisation_config(initial_pose={"x": 3.0, "y": 5.0, "theta": 0.4},
+                                                        lost_after_scans=6, global_spacing_m=1.0,
+                                                        global_headings=4), lmap)
+    for k, scan in enumerate(scans):
+        pipeline.add_odometry(float(k), np.zeros(3))
+        pipeline.add_scan(scan)
+    status = pipeline.status()["localisation"]
+    assert status["relocalisations"] == 1 and status["global_localisations"] == 1, status
+    assert status["global_fix_scan"] == 11 and not status["searching"], status     # 5 + 6 scans unmatched
+    pose = pipeline.snapshot().poses[-1]
+    assert np.hypot(*(pose[:2] - truth[-1, :2])) < 0.1 and abs(pose[2] - truth[-1, 2]) < math.radians(2), pose
+
+
 def test_icp_match_of_a_180_degree_scan_has_a_covariance():
     plan = l_shaped_floor()
     run = simulate_run(plan, 3, np.random.default_rng(3), "none")

@@ -362,6 +362,10 @@ class LocalisationConfig(_Strict):
     global_retry_scans: int = Field(
         5, ge=1, description="until a fix, global localisation is tried again every this many scans, the robot "
                              "meanwhile carried by odometry from the best guess")
+    lost_after_scans: int = Field(
+        10, ge=0, description="this many scans in a row without a usable map match and the robot is taken as "
+                              "lost (a wrong global fix, a kidnapped robot): global localisation searches again "
+                              "(0: never)")
     max_global_rays: float = Field(
         3e7, gt=0, description="budget of map-scan rays of one global localisation (about 0.25 s of a core per 1e6); "
                                "over it the hypothesis grid gets coarser")

@@ -219,7 +219,8 @@ class _Counters:
     match_failures: int = 0
     spots_ignored: int = 0
     global_localisations: int = 0
-    global_fix_scan: int | None = None   # the scan (0-based) whose global localisation was a fix
+    global_fix_scan: int | None = None   # the scan (0-based) of the last global localisation that was a fix
+    relocalisations: int = 0             # times the robot was taken as lost and searched for again
     timings_s: dict = field(default_factory=lambda: {"matching": 0.0})
 
 
@@ -251,6 +252,7 @@ class LocalisationPipeline:
         self._version = 0
         self._searching = False         # global localisation has not found a certain fix yet
         self._searched_at = 0           # scans processed when it was last tried
+        self._unmatched = 0             # scans in a row without a usable map match
         self.counters = _Counters()
 
     # ------------------------------------------------------------------ input
@@ -280,7 +282,7 @@ class LocalisationPipeline:
         if self._x is None:
             self._start(scan)
         elif self._searching and self.counters.scans_processed - self._searched_at >= self.cfg.global_retry_scans:
-            self._start(scan)
+            self._search(scan)
         else:
             # Predict with the increment since the last scan (seed 000 eqs. 10-11)
             delta, q = increment_with_covariance(*self._last_odom, odom, odom_unc, self._noise)
@@ -292,6 +294,7 @@ class LocalisationPipeline:
                 self._x = x_pred
             else:
                 self._x, self._p = self._correct(scan, x_pred, p_pred)
+                self._check_lost()
         self.counters.timings_s["matching"] += time.perf_counter() - t0
         self._last_odom = (np.asarray(odom, float), odom_unc)
         self._last_scan = current
@@ -324,6 +327,11 @@ class LocalisationPipeline:
             x0 = np.array([cfg.initial_pose.x, cfg.initial_pose.y, cfg.initial_pose.theta])
             self._x, self._p = self._correct(scan, x0, p0)
             return
+        self._search(scan)
+
+    def _search(self, scan: LaserScan) -> None:
+        """Global localisation on this scan; a fix ends the search, anything less leaves it on."""
+        cfg = self.cfg
         self.counters.global_localisations += 1
         self._searching, self._searched_at = True, self.counters.scans_processed
         try:
@@ -346,6 +354,17 @@ class LocalisationPipeline:
             # match will be gated against, until the next try
             self._p = np.diag([1e4, 1e4, math.pi ** 2])
 
+    def _check_lost(self) -> None:
+        """After ``lost_after_scans`` scans in a row without a usable map match, search globally again."""
+        limit = self.cfg.lost_after_scans
+        if limit and self._unmatched >= limit:
+            log.warning("no usable map match for %d scans: localising globally again", self._unmatched)
+            self.counters.relocalisations += 1
+            self._unmatched = 0
+            self._searching = True
+            self._searched_at = self.counters.scans_processed - self.cfg.global_retry_scans   # at the next scan
+            self._p = np.diag([1e4, 1e4, math.pi ** 2])
+
     def _correct(self, scan: LaserScan, x_pred: np.ndarray, p_pred: np.ndarray):
         """Match the scan from the prediction and fuse it if it is good and consistent."""
         sigma = math.sqrt(max(p_pred[0, 0], p_pred[1, 1]))
@@ -354,16 +373,20 @@ class LocalisationPipeline:
         except CairnError as exc:
             log.debug("scan %s not matched: %s", scan.stamp, exc)
             self.counters.match_failures += 1
+            self._unmatched += 1
             return x_pred, p_pred
         self._last_quality = {"matcher": m.matcher, **m.quality}
         if not m.usable:
             self.counters.matches_poor += 1
+            self._unmatched += 1
             return x_pred, p_pred
         x, p, chi2 = kalman_fuse(x_pred, p_pred, m.pose, m.covariance)
         if chi2 > self.cfg.gate_chi2:
             self.counters.matches_gated += 1
+            self._unmatched += 1
             return x_pred, p_pred
         self.counters.matches_used += 1
+        self._unmatched = 0
         return x, p
 
     def _record(self, scan: LaserScan) -> None:
@@ -396,6 +419,7 @@ class LocalisationPipeline:
                              "matches_poor": c.matches_poor, "matches_gated": c.matches_gated,
                              "match_failures": c.match_failures, "global_localisations": c.global_localisations,
                              "global_fix_scan": c.global_fix_scan, "searching": self._searching,
+                             "relocalisations": c.relocalisations,
                              "last_match": self._last_quality},
             "spots_ignored": c.spots_ignored,
             "timings_s": {k: round(v, 4) for k, v in c.timings_s.items()},
