@@ -147,6 +147,8 @@ def run_world(job: _Job) -> dict[str, Any]:
             out["fix_s"] = None if k is None else round(float(done[rows[k]]), 3)
             out["first_error_m"] = float(np.hypot(*(snap.poses[0, :2] - truth[0, :2])))
             out["after_fix"] = None if k is None else map_errors(truth[k:], snap.poses[k:])
+            out["global_localisations"] = status["global_localisations"]
+            out["relocalisations"] = status["relocalisations"]
         row[mode] = out
     return row
 
