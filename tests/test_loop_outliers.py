@@ -5,6 +5,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
+from cairn.frontends.pose2d import compose
 from cairn.graph.loop_outliers import Constraint, between_chi2, fold_chain, loop_inliers, pose2_logmap
 
 
@@ -43,13 +44,29 @@ def test_a_folded_chain_carries_the_compounded_covariance():
     for z in steps:
         expected = expected.compose(gtsam.Pose2(*z))
     np.testing.assert_allclose(total, [expected.x(), expected.y(), expected.theta()], atol=1e-12)
-    samples = []
-    for _ in range(8000):
-        pose = gtsam.Pose2()
-        for z, c in zip(steps, covs):
-            pose = pose.compose(gtsam.Pose2(*z)).compose(gtsam.Pose2.Expmap(rng.multivariate_normal(np.zeros(3), c)))
-        samples.append(gtsam.Pose2.Logmap(expected.between(pose)))
+    # 8000 chains at once: each step, then its error drawn in the step's tangent space (Expmap)
+    pose = np.zeros((8000, 3))
+    for z, c in zip(steps, covs):
+        errors = rng.multivariate_normal(np.zeros(3), c, size=len(pose))
+        pose = compose(compose(pose, np.broadcast_to(z, pose.shape)), _expmap(errors))
+    samples = [gtsam.Pose2.Logmap(expected.between(gtsam.Pose2(*p))) for p in pose]
     np.testing.assert_allclose(np.cov(np.array(samples).T), cov, atol=0.03 * np.abs(cov).max())
+
+
+def _expmap(xi: np.ndarray) -> np.ndarray:
+    """SE(2) exponential (k, 3) of tangent vectors (vx, vy, ω) (k, 3), as gtsam.Pose2.Expmap."""
+    vx, vy, w = xi.T
+    small = np.abs(w) < 1e-9
+    ws = np.where(small, 1.0, w)
+    a, b = np.where(small, 1.0, np.sin(ws) / ws), np.where(small, 0.0, (1.0 - np.cos(ws)) / ws)
+    return np.column_stack([a * vx - b * vy, b * vx + a * vy, w])
+
+
+def test_the_sampling_expmap_is_gtsams():
+    xi = np.random.default_rng(3).normal(0.0, [0.3, 0.3, 1.0], (20, 3))
+    xi[0, 2] = 0.0
+    np.testing.assert_allclose(_expmap(xi), [[(p := gtsam.Pose2.Expmap(v)).x(), p.y(), p.theta()] for v in xi],
+                               atol=1e-12)
 
 
 def _square_run(laps: int = 2, side: int = 10):
