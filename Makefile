@@ -19,8 +19,9 @@ setup: $(BIN)/cairn
 run: setup
 	$(BIN)/cairn serve --host $(HOST) --port $(PORT) --data-dir $(DATA)
 
+# one process per core; a module's tests share a process (its servers start once)
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadscope
 
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow"
