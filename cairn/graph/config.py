@@ -322,7 +322,7 @@ class SpotConfig(_Strict):
 class LocalisationMatcher(str, Enum):
     """How a localisation session corrects a scan against its map."""
 
-    auto = "auto"        # X1SMSM for panoramic scans, ICP otherwise
+    auto = "auto"        # ICP, and X1SMSM for a panoramic scan ICP could not match
     x1smsm = "x1smsm"    # seed 004 (non-panoramic scans closed by an arc, §6.1)
     icp = "icp"          # point-to-line ICP against the map's occupied cells, Censi covariance
 

@@ -13,13 +13,17 @@ filter on SE(2) in (x, y, θ)):
 * correct: the scan matched against the map from x⁻ — point-to-line ICP against the
   occupied cells with Censi's covariance (seed 000 eq. 14) × ``covariance_inflation``,
   or X1SMSM (seed 004 §5) against map-scans ray-cast into the map (fixed sigmas: X1SMSM
-  gives no covariance). ``matcher: auto`` takes X1SMSM for panoramic scans, ICP otherwise;
+  gives no covariance). ``matcher: auto`` takes ICP, and X1SMSM for a panoramic scan ICP
+  could not match;
 * fuse: the match z is a direct measurement of the pose, K = P⁻ (P⁻ + R)⁻¹,
   x = x⁻ + K (z ⊖ x⁻), P = (I − K) P⁻ — if the match is good enough (inliers, RMS) and
   within ``gate_chi2`` of the prediction; otherwise x = x⁻.
 
 Without an initial pose the first scan is localised globally: hypotheses over the free
-cells ranked by CAER and the best registered by X1SMSM (seed 004 §8), then refined by ICP.
+cells ranked by CAER and the best registered by X1SMSM (seed 004 §8), each refined by ICP.
+Until a fix (ICP explains ``global_fix_inlier_ratio`` of the scan) the robot is carried by
+odometry and the search is tried again every ``global_retry_scans`` scans; after
+``lost_after_scans`` scans in a row without a usable map match it searches again.
 """
 from __future__ import annotations
 
