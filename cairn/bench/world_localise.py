@@ -29,7 +29,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from cairn.bench.slam import InlineExecutor
+from cairn.bench.world_matrix import executor
 from cairn.bench.world_sim import WorldError, simulate_drive
 from cairn.bench.worlds import BUILDERS, REARRANGEABLE, get_world
 
@@ -58,10 +58,16 @@ def drives_of(world_name: str) -> tuple[str, str]:
     return mapping, second
 
 
-def map_errors(true_poses: np.ndarray, poses: np.ndarray) -> dict[str, float]:
-    """Error of poses (n, 3) against the truth (n, 3) in the map frame, no alignment."""
+def _pose_errors(true_poses: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position (n,) m and heading (n,) rad errors of poses (n, 3) against the truth, map frame."""
     d = np.hypot(*(poses[:, :2] - true_poses[:, :2]).T)
     dth = np.abs(np.remainder(poses[:, 2] - true_poses[:, 2] + math.pi, 2 * math.pi) - math.pi)
+    return d, dth
+
+
+def map_errors(true_poses: np.ndarray, poses: np.ndarray) -> dict[str, float]:
+    """Error of poses (n, 3) against the truth (n, 3) in the map frame, no alignment."""
+    d, dth = _pose_errors(true_poses, poses)
     return {"rmse_m": float(np.sqrt(np.mean(d ** 2))), "max_m": float(d.max()),
             "final_m": float(d[-1]), "heading_rmse_deg": float(np.degrees(np.sqrt(np.mean(dth ** 2))))}
 
@@ -90,8 +96,7 @@ def _replay_timed(pipeline, run) -> np.ndarray:
 def first_fix(true_poses: np.ndarray, poses: np.ndarray) -> int | None:
     """Index of the first pose within FIX_M / FIX_RAD of the truth that stays so for FIX_HOLD_SCANS more
     (or to the end of the drive, if it ends sooner)."""
-    d = np.hypot(*(poses[:, :2] - true_poses[:, :2]).T)
-    dth = np.abs(np.remainder(poses[:, 2] - true_poses[:, 2] + math.pi, 2 * math.pi) - math.pi)
+    d, dth = _pose_errors(true_poses, poses)
     ok = (d <= FIX_M) & (dth <= FIX_RAD)
     for k in np.flatnonzero(ok):
         if ok[k:k + FIX_HOLD_SCANS + 1].all():
@@ -211,20 +216,16 @@ def bench_world_localise(worlds: Sequence[str] | None = None, level: str = "medi
 
     ``localisation``: the localisation sessions' config section (default: the defaults).
     """
-    from concurrent.futures import ProcessPoolExecutor
-
     names = list(worlds or BUILDERS)
     unknown = [w for w in names if w not in BUILDERS]
     if unknown:
         raise WorldError(f"unknown world {unknown[0]!r} (have: {', '.join(BUILDERS)})")
-    if jobs < 1:
-        raise WorldError(f"jobs must be at least 1, got {jobs}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     todo = [_Job(w, level, s, out_dir, localisation) for w in names for s in seeds]
     emit(table_header())
     runs = []
-    with (InlineExecutor() if jobs == 1 else ProcessPoolExecutor(max_workers=jobs)) as pool:
+    with executor(jobs) as pool:
         for row in pool.map(run_world, todo):
             runs.append(row)
             emit(table_row(row))

@@ -194,7 +194,8 @@ def write_maps(stem: Path, snapshot, map_cfg, geometry, ref2est) -> None:
     stem.parent.joinpath(f"{stem.name}.plan.png").write_bytes(render_png(grid, segments=plan, segments_width_px=1))
 
 
-def _executor(jobs: int):
+def executor(jobs: int):
+    """Runs in this process (1) or in ``jobs`` processes."""
     if jobs < 1:
         raise WorldError(f"jobs must be at least 1, got {jobs}")
     return InlineExecutor() if jobs == 1 else ProcessPoolExecutor(max_workers=jobs)
@@ -346,7 +347,7 @@ def bench_worlds(worlds: Sequence[str] | None = None, levels: Sequence[str] = LE
                  maps == "all" or (maps == "first" and c.seed == first_seed)) for c in cases]
     emit(table_header())
     runs, nees_rows = [], {}
-    with _executor(jobs) as pool:
+    with executor(jobs) as pool:
         for row in pool.map(run_case, todo):
             nees_rows[_run_key(row)] = row.pop("_nees")
             runs.append(row)
@@ -364,5 +365,5 @@ def bench_worlds(worlds: Sequence[str] | None = None, levels: Sequence[str] = LE
     return {"settings": settings, "runs": runs, "summary": summary, "nees_over_worlds": over}
 
 
-__all__ = ["LEVELS", "SEEDS", "TARGET_ATE_M", "WorldCase", "bench_worlds", "format_nees", "format_summary",
+__all__ = ["LEVELS", "SEEDS", "TARGET_ATE_M", "WorldCase", "bench_worlds", "executor", "format_nees", "format_summary",
            "replay_run", "run_case", "summarise", "table_header", "table_row", "world_cases"]

@@ -171,8 +171,7 @@ class GridMap:
     origin_xy: np.ndarray
     resolution_m: float
     min_step: float = 0.5
-    _free_m: np.ndarray = field(init=False, repr=False)
-    _free_cells: np.ndarray = field(init=False, repr=False)     # the same, in cells
+    _free_cells: np.ndarray = field(init=False, repr=False)     # empty radius around each cell, in cells
 
     def __post_init__(self):
         occ = np.asarray(self.occupied, dtype=bool)
@@ -192,8 +191,7 @@ class GridMap:
             free = np.maximum(edt - math.sqrt(2.0), 0.0) * self.resolution_m
         else:
             free = np.full(occ.shape, np.inf)
-        object.__setattr__(self, "_free_m", free.astype(np.float32))
-        object.__setattr__(self, "_free_cells", self._free_m / self.resolution_m)
+        object.__setattr__(self, "_free_cells", free.astype(np.float32) / self.resolution_m)
 
     @staticmethod
     def from_probability(probability, origin_xy, resolution_m: float, threshold: float = 0.5,

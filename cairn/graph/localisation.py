@@ -156,6 +156,9 @@ def _from_x1(res, base2laser, cfg) -> MapMatch:
     return MapMatch(base2map, cov, "x1smsm", quality, bool(res.converged))
 
 
+# A pose no map match will be gated against: wherever in the map, any heading
+UNKNOWN_POSE_COVARIANCE = np.diag([1e4, 1e4, math.pi ** 2])
+
 # Map-scans one X1SMSM registration casts, about (measured: a 180-beam scan on a 28 x 16 m floor)
 REGISTRATION_MAP_SCANS = 6400
 
@@ -344,7 +347,7 @@ class LocalisationPipeline:
             log.warning("global localisation failed: %s", exc)
             self.counters.match_failures += 1
             if self._x is None:
-                self._x, self._p = np.zeros(3), np.diag([1e4, 1e4, math.pi ** 2])
+                self._x, self._p = np.zeros(3), UNKNOWN_POSE_COVARIANCE.copy()
             return
         self._last_quality = {"matcher": found.matcher, **found.quality}
         self._x, self._p = found.pose, found.covariance
@@ -356,7 +359,7 @@ class LocalisationPipeline:
         else:
             # Not certain: carried by odometry from the best guess, with an uncertainty that no map
             # match will be gated against, until the next try
-            self._p = np.diag([1e4, 1e4, math.pi ** 2])
+            self._p = UNKNOWN_POSE_COVARIANCE.copy()
 
     def _check_lost(self) -> None:
         """After ``lost_after_scans`` scans in a row without a usable map match, search globally again."""
@@ -367,7 +370,7 @@ class LocalisationPipeline:
             self._unmatched = 0
             self._searching = True
             self._searched_at = self.counters.scans_processed - self.cfg.global_retry_scans   # at the next scan
-            self._p = np.diag([1e4, 1e4, math.pi ** 2])
+            self._p = UNKNOWN_POSE_COVARIANCE.copy()
 
     def _correct(self, scan: LaserScan, x_pred: np.ndarray, p_pred: np.ndarray):
         """Match the scan from the prediction and fuse it if it is good and consistent."""
