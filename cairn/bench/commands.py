@@ -106,11 +106,20 @@ def _bench_load_command(args: argparse.Namespace) -> int:
     return 0 if report["errors"] == 0 else 1
 
 
+def _bench_memory_command(args: argparse.Namespace) -> int:
+    from cairn.bench.memory import bench_memory, format_report
+
+    report = bench_memory(Path(args.log), sessions=args.sessions)
+    print(format_report(report))
+    print(json.dumps(report))
+    return 0
+
+
 def _bench_scaling_command(args: argparse.Namespace) -> int:
     from cairn.bench.scaling import bench_scaling, format_report
-    from cairn.graph.kernels import load_kernels
+    from cairn.graph.warmup import warm_up
 
-    load_kernels()
+    warm_up()
     report = bench_scaling(drives=tuple(args.drives), seed=args.seed, config=parse_config(args.config),
                            duration_scale=args.scale, progress=lambda line: print(line, flush=True))
     print(format_report(report.get("hour"), report.get("lidar")))
@@ -303,6 +312,15 @@ def add_bench_commands(commands) -> None:
                    help="GET map.png after every K batches, 0 never (default 5)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed of the runs (default 0)")
     p.set_defaults(run=_bench_load_command)
+    p = benches.add_parser(
+        "memory", help="what sessions add to an idle service's memory",
+        description="Starts a server of its own on loopback, waits until it has warmed up, then replays LOG "
+                    "into SESSIONS sessions at once (cairn replay, each its own process). Prints the idle "
+                    "server's memory (PSS of the server and every process under it), the peak while the "
+                    "replays ran, what they added and what that is a session, and last one JSON object.")
+    p.add_argument("log", help="CARMEN log (e.g. one noisy_odometry.py made)")
+    p.add_argument("--sessions", type=positive_int, default=1, metavar="N", help="sessions at once (default 1)")
+    p.set_defaults(run=_bench_memory_command)
     p = benches.add_parser(
         "scaling", help="cost over an hour's drive, and of a 40 Hz lidar",
         description="Two simulated drives through an office floor with loops, streamed to one pipeline in this "

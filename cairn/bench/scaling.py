@@ -115,7 +115,7 @@ def run_drive(drive: Drive, seed: int = 0, level: str = "medium", window_s: floa
     """Stream the drive into a fresh pipeline; the cost of each ``window_s`` of it."""
     from cairn.graph.config import SessionConfig
     from cairn.graph.pipeline import SlamPipeline
-    from cairn.graph.kernels import load_kernels
+    from cairn.graph.warmup import warm_up
 
     plan = office_loops_floor()
     rng = np.random.default_rng(seed)
@@ -123,7 +123,7 @@ def run_drive(drive: Drive, seed: int = 0, level: str = "medium", window_s: floa
     n = int(round(drive.duration_s * drive.rate_hz))
     true_poses = drive_route(plan.route, plan.closed, n, period)
     odom = drift_odometry(true_poses, rng, level)
-    load_kernels()
+    warm_up()
     pipeline = SlamPipeline(SessionConfig.model_validate(dict(config or {})))
     windows = [Window(k * window_s, min((k + 1) * window_s, drive.duration_s))
                for k in range(int(math.ceil(drive.duration_s / window_s)))]

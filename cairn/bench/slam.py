@@ -247,13 +247,13 @@ def replay_in_process(carmen: CarmenLog, est_path: Path, config: Mapping[str, An
     from cairn.graph.exports import write_tum_trajectory
     from cairn.graph.pipeline import SlamPipeline
 
-    from cairn.graph.kernels import load_kernels
+    from cairn.graph.warmup import warm_up
 
     wheels = OdometrySource(odometry_source) is OdometrySource.wheels
     config = with_wheel_geometry(config) if wheels else dict(config or {})
     session_config = SessionConfig.model_validate(config)
     streams = wheel_streams(carmen, config["wheels"]) if wheels else None
-    load_kernels()       # as a server does at start-up: compiled code is loaded outside the clock
+    warm_up()            # as a server does at start-up: outside the clock
     t0 = time.perf_counter()
     pipeline = SlamPipeline(session_config)
     if wheels:

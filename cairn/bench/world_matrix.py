@@ -108,11 +108,11 @@ def replay_run(run: WorldRun, config: Mapping[str, Any] | None = None):
     """Feed the drive to a fresh pipeline, settle it; (pipeline, snapshot, line sightings, wall s)."""
     # Imported here: gtsam loads only for this command
     from cairn.bench.slam import feed_log
-    from cairn.graph.kernels import load_kernels
+    from cairn.graph.warmup import warm_up
     from cairn.graph.pipeline import SlamPipeline
 
     cfg = session_config(run, config)
-    load_kernels()       # as a server does at start-up: compiled code is loaded outside the clock
+    warm_up()            # as a server does at start-up: outside the clock
     t0 = time.perf_counter()
     pipeline = SlamPipeline(cfg)
     lines = LineSightingLog(pipeline._graph)          # the line factors' measurements, as they go in

@@ -57,18 +57,19 @@ def _description(settings: Settings) -> str:
 
 
 def _warmed(factory: PipelineFactory, loaded: threading.Event) -> PipelineFactory:
-    """``factory`` once GTSAM and the compiled kernels are loaded: a thread loads them at start-up
-    (a minute of compiling on the first start after an install, about a second later on), so
-    the service answers at once and no session's first scans wait for a compiler. ``loaded`` is
-    set once they are."""
+    """``factory`` once the process is warmed up (graph.warmup: GTSAM and the compiled kernels
+    loaded, one small simulated session mapped): a thread does it at start-up (a minute of
+    compiling on the first start after an install, about a second later on), so the service
+    answers at once and no session's first scans wait for a compiler or pay for paging in the
+    libraries' code. ``loaded`` is set once it is done."""
 
     def load() -> None:
         try:
             import cairn.graph.pipeline  # noqa: F401  -- GTSAM
-            from cairn.graph.kernels import load_kernels
-            load_kernels()
+            from cairn.graph.warmup import warm_up
+            warm_up()
         except Exception:   # each kernel then compiles on its first call instead
-            log.exception("loading the compiled kernels failed")
+            log.exception("warming up (the compiled kernels, a simulated session) failed")
         finally:
             loaded.set()
 

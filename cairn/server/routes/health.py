@@ -12,8 +12,9 @@ router = APIRouter(tags=["health"])
 class Health(BaseModel):
     status: str
     sessions: int
-    kernels: str = Field(description="`ready`, or `loading` while the compiled kernels load at start-up "
-                                     "(sessions wait for them; the first start after an install compiles "
+    kernels: str = Field(description="`ready`, or `loading` while the service warms up at start-up: the "
+                                     "compiled kernels load and one small simulated session is mapped "
+                                     "(sessions wait for it; the first start after an install compiles "
                                      "for about a minute)")
 
 
