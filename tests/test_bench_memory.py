@@ -21,6 +21,7 @@ def test_a_session_adds_only_its_own_memory_to_the_warmed_up_server(tmp_path, ca
     assert report["sessions"] == 1
     assert "replayed 300 scans" in report["replays"][0]
     assert report["idle_mb"] > 100                      # the interpreter, numpy, GTSAM, the kernels
-    # 6 MiB on this log; 13 MiB when the first session paid for paging in GTSAM's code and the
-    # kernels' pools itself (the server's start-up warm-up left out)
-    assert 0 < report["added_mb"] < 8.5
+    assert report["added_mb"] > 0
+    # what the session wrote (heap): 5.6 MiB on this log. (Its PSS moves with what other processes
+    # on the machine map of the same libraries, so it is not the figure to hold here.)
+    assert 0 < report["added_written_mb"] < 8.0

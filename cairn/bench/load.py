@@ -68,9 +68,11 @@ def peak_rss_mb(pid: int | None) -> float | None:
     return None if kb is None else round(kb / 1024.0, 1)
 
 
-def tree_pss_mb(pid: int | None) -> tuple[float, int] | None:
+def tree_pss_mb(pid: int | None, fields: tuple[str, ...] = ("Pss:",)) -> tuple[float, int] | None:
     """(MiB, processes): the proportional set size of process ``pid`` and every process under it,
-    summed; None when ``pid`` is unknown. Processes that end while it reads are left out."""
+    summed; None when ``pid`` is unknown. Processes that end while it reads are left out.
+    ``fields``: other /proc/PID/smaps_rollup lines to sum instead (e.g. the private pages,
+    which no other process's mappings change)."""
     if pid is None or not os.path.exists(f"/proc/{pid}"):
         return None
     children: dict[int, list[int]] = {}
@@ -88,10 +90,18 @@ def tree_pss_mb(pid: int | None) -> tuple[float, int] | None:
     while todo:
         p = todo.pop()
         todo.extend(children.get(p, []))
-        kb = _status_kb(f"/proc/{p}/smaps_rollup", "Pss:") or _status_kb(f"/proc/{p}/status", "VmRSS:")
+        kb = _rollup_kb(p, fields)
         if kb is not None:
             total_kb, count = total_kb + kb, count + 1
     return (round(total_kb / 1024.0, 1), count) if count else None
+
+
+def _rollup_kb(pid: int, fields: tuple[str, ...]) -> int | None:
+    """The sum of ``fields`` of /proc/PID/smaps_rollup (VmRSS when it cannot be read); None when neither can."""
+    values = [_status_kb(f"/proc/{pid}/smaps_rollup", key) for key in fields]
+    if all(v is not None for v in values):
+        return sum(values)
+    return _status_kb(f"/proc/{pid}/status", "VmRSS:")
 
 
 def _status_kb(path: str, key: str) -> int | None:
@@ -110,9 +120,9 @@ class _MemorySampler(threading.Thread):
     """Samples ``tree_pss_mb(pid)`` until stopped, and once more then; keeps the largest sum and
     process count. (The last sample sees every process a run too short for the period started.)"""
 
-    def __init__(self, pid: int | None, period_s: float = 0.25):
+    def __init__(self, pid: int | None, period_s: float = 0.25, fields: tuple[str, ...] = ("Pss:",)):
         super().__init__(name="memory-sampler", daemon=True)
-        self.pid, self.period_s = pid, period_s
+        self.pid, self.period_s, self.fields = pid, period_s, fields
         self.peak_mb: float | None = None
         self.peak_processes: int | None = None
         self._stop_event = threading.Event()
@@ -129,7 +139,7 @@ class _MemorySampler(threading.Thread):
             self._sample()
 
     def _sample(self) -> None:
-        sample = tree_pss_mb(self.pid)
+        sample = tree_pss_mb(self.pid, self.fields)
         if sample is not None:
             self.peak_mb = max(self.peak_mb or 0.0, sample[0])
             self.peak_processes = max(self.peak_processes or 0, sample[1])
