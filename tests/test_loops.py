@@ -136,7 +136,7 @@ def test_verify_recovers_a_revisit_from_a_far_guess_when_drift_is_large(laps, di
     lc = closer()
     j = lc.propose(k, est, laps.path_m, drift)
     assert j is not None
-    m = lc.verify(j, k, est, laps.poses, drift, laps.scans, laps.scans[k].points)
+    m = lc.verify(j, k, est, laps.poses, drift, laps.scans, laps.scans[k])
     assert m is not None, lc.last_reason
     assert (m.j, m.k) == (j, k)
     np.testing.assert_allclose(m.guess, between(est[j], est[k]))
@@ -153,7 +153,7 @@ def test_verify_refines_a_near_guess_when_drift_is_small(laps):
     est[k] = compose(laps.poses[k], NEAR_OFFSET)
     lc = closer()
     j = lc.propose(k, est, laps.path_m, drift)
-    m = lc.verify(j, k, est, laps.poses, drift, laps.scans, laps.scans[k].points)
+    m = lc.verify(j, k, est, laps.poses, drift, laps.scans, laps.scans[k])
     assert m is not None, lc.last_reason
     dist_m, angle_deg = loop_error(m, laps)
     assert dist_m < 0.03 and angle_deg < 1.0, f"off by {dist_m:.3f} m, {angle_deg:.2f} deg"
@@ -169,14 +169,14 @@ def test_a_local_map_the_verifier_dropped_is_made_again_the_same(laps):
     est[k] = displaced(laps.poses[k], 0.0)
     lc = closer()
     j = lc.propose(k, est, laps.path_m, drift)
-    job = lc.prepare(j, k, est, laps.poses, drift, laps.scans, laps.scans[k].points)
+    job = lc.prepare(j, k, est, laps.poses, drift, laps.scans, laps.scans[k])
     first = lc.verifier.run(job)
     assert first.match is not None, first.reason
 
     others = [int(o) for o in np.linspace(1, k - 20, LoopVerifier.MAX_CACHED_MAPS + 2).astype(int) if o != j]
     assert len(set(others)) > LoopVerifier.MAX_CACHED_MAPS
     for o in others:
-        lc.verifier.run(lc.prepare(o, k, est, laps.poses, drift, laps.scans, laps.scans[k].points))
+        lc.verifier.run(lc.prepare(o, k, est, laps.poses, drift, laps.scans, laps.scans[k]))
         assert lc.verifier.cached_maps <= LoopVerifier.MAX_CACHED_MAPS
 
     again = lc.verifier.run(job)
@@ -192,7 +192,7 @@ def test_a_scan_from_another_building_is_rejected_and_paces_retries(laps):
     j = lc.propose(k, laps.poses, laps.path_m, drift)
     rng = np.random.default_rng(0)
     elsewhere = simulate_scan(ROOM_WALLS, ROOM_LASER, 0.0, rng)
-    source = oriented(elsewhere.points(), elsewhere.angle_increment).points
+    source = oriented(elsewhere.points(), elsewhere.angle_increment)
     assert lc.verify(j, k, laps.poses, laps.poses, drift, laps.scans, source) is None
     assert lc.counters.rejected == 1 and lc.counters.verified == 0
     # After a failure the next keyframe is not searched again, the one after is
@@ -205,7 +205,7 @@ def test_a_scan_from_another_building_is_rejected_and_paces_retries(laps):
 def verified_loop(lc: LoopCloser, k: int, est: np.ndarray, drift: np.ndarray, laps: Keyframes):
     j = lc.propose(k, est, laps.path_m, drift)
     assert j is not None, f"no candidate for keyframe {k}"
-    m = lc.verify(j, k, est, laps.poses, drift, laps.scans, laps.scans[k].points)
+    m = lc.verify(j, k, est, laps.poses, drift, laps.scans, laps.scans[k])
     assert m is not None, lc.last_reason
     return m
 
@@ -321,7 +321,7 @@ def corridor_loop(corridor: Keyframes, offset=(0.2, 0.1, np.radians(1.5)), drift
     lc = closer(**loop_options)
     j = lc.propose(k, est, corridor.path_m, drift)
     assert j is not None and j < 64
-    return lc, lc.verify(j, k, est, corridor.poses, drift, corridor.scans, corridor.scans[k].points)
+    return lc, lc.verify(j, k, est, corridor.poses, drift, corridor.scans, corridor.scans[k])
 
 
 def test_a_corridor_loop_corrects_across_and_in_heading_but_not_along(corridor):
@@ -389,3 +389,27 @@ def test_a_corridor_loop_leaves_the_drift_along_the_corridor_as_it_was(corridor)
     pinned = replace(m, corridor=False)
     assert lc.gate(pinned, corridor.poses, corridor.drift_var(DRIFT_CORRIDOR)) == [pinned]
     assert lc.gate(later, corridor.poses, vague) == [later]
+
+
+def test_a_rack_seen_from_the_next_aisle_does_not_close_a_loop_onto_its_far_face():
+    """A back-to-back rack (12 m by 1.2 m) between two aisles: keyframes in the south aisle map its
+    south face; a keyframe in the north aisle sees its north face. With the estimate 1.2 m south of
+    the truth (the rack's depth), that face lands exactly on the mapped one: nearest neighbours
+    align the two, and only their normals -- each towards the laser that saw it -- tell them apart."""
+    depth = 1.2
+    rack = np.array([[0, 0, 12, 0], [12, 0, 12, depth], [12, depth, 0, depth], [0, depth, 0, 0]], float)
+    south = np.column_stack([np.arange(2.0, 10.01, 0.25), np.full(33, -1.5), np.full(33, np.pi / 2)])
+    north = np.array([[6.0, depth + 1.5, -np.pi / 2]])
+    poses = np.vstack([south, north])
+    rng = np.random.default_rng(5)
+    scans = [oriented(s.points(), s.angle_increment)
+             for s in (simulate_scan(rack, p, 0.0, rng, max_range_m=8.0) for p in poses)]
+    k, j = len(poses) - 1, 16                              # j: the south keyframe across from k
+    estimate = poses.copy()
+    estimate[k, 1] -= depth
+    drift = np.zeros((len(poses), 2))
+    drift[k] = [0.003, 1e-5]                               # a window of 0.3 m: ICP from the estimate
+    aliased = closer(oriented_matching=False).verify(j, k, estimate, poses, drift, scans, scans[k])
+    assert aliased is not None                             # the north face on the south one, 1.2 m off
+    np.testing.assert_allclose(compose(poses[j], aliased.measurement)[:2], estimate[k, :2], atol=0.02)
+    assert closer().verify(j, k, estimate, poses, drift, scans, scans[k]) is None

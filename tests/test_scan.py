@@ -57,6 +57,8 @@ def test_normals_on_walls_are_perpendicular_and_line_like(laser2map):
     off_deg = np.degrees(np.arcsin(np.abs(normals_map[np.arange(labels.size), along_wall])))
     assert off_deg[interior].max() < 2.0
     assert planar[interior].all()
+    # each normal on the side of its wall the laser saw: towards the laser, inside the room
+    assert np.all(np.einsum("ij,ij->i", normals[interior], pts[interior]) < 0)
 
 
 @pytest.mark.parametrize("laser2map", laser_poses(6))

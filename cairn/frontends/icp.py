@@ -128,6 +128,10 @@ class IcpParams:
     min_inliers: int = 20
     degenerate_ratio: float = 1e-3
     min_support: float = 0.0      # pairs needed along a direction for full information (0: off)
+    # point-to-line only: pair a source point with a reference point only when their normals, both
+    # towards the sensor that saw them (``scan_normals``), face the same way -- the same side of a
+    # surface; the front of a thin structure never pairs with its back (``match``'s source_normals)
+    oriented: bool = False
 
 
 def _gate_schedule(params: IcpParams, it: int) -> float:
@@ -136,27 +140,30 @@ def _gate_schedule(params: IcpParams, it: int) -> float:
     return params.max_correspondence_m * (params.min_correspondence_m / params.max_correspondence_m) ** frac
 
 
-def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: IcpParams = IcpParams()) -> IcpResult:
+def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: IcpParams = IcpParams(),
+          source_normals: np.ndarray | None = None) -> IcpResult:
     """Align source points (n, 2) to the reference cloud starting from ``initial_guess`` (3,).
 
     Gauss-Newton on robust (Huber) point-to-line or point-to-point residuals,
     with nearest-neighbour association through the reference's point grid.
+    ``source_normals`` (n, 2), towards the sensor, are needed with ``params.oriented``.
     Raises DegenerateMatch when fewer than ``params.min_inliers`` pairs remain.
     """
     source = np.ascontiguousarray(source, dtype=float)
     x = np.array(initial_guess, dtype=float)
     if params.metric is IcpMetric.point_to_line:
         g = reference.grid
+        normals = _source_normals(source, source_normals, params)
         status, count, it, converged = _icp_point_to_line(
-            source, g.points, reference.lines, reference.planar, g.origin[0], g.origin[1], g.cell_m, g.width,
-            g.height, g.starts, g.order, x, params.max_iterations, params.max_correspondence_m,
+            source, normals, params.oriented, g.points, reference.lines, reference.planar, g.origin[0], g.origin[1],
+            g.cell_m, g.width, g.height, g.starts, g.order, x, params.max_iterations, params.max_correspondence_m,
             params.min_correspondence_m, params.huber_m, params.tolerance_m, params.tolerance_rad, params.min_inliers)
         if status == _TOO_FEW:
             raise DegenerateMatch(f"only {count} correspondences within "
                                   f"{_gate_schedule(params, it - 1):.2f} m")
         if status == _SINGULAR:
             raise DegenerateMatch("singular normal equations")
-        return _finish_point_to_line(source, reference, x, params, it, converged)
+        return _finish_point_to_line(source, normals, reference, x, params, it, converged)
     converged = False
     it = 0
     for it in range(1, params.max_iterations + 1):
@@ -187,12 +194,33 @@ def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: 
 _OK, _TOO_FEW, _SINGULAR = 0, 1, 2
 
 
+def _source_normals(source: np.ndarray, normals: np.ndarray | None, params: IcpParams) -> np.ndarray:
+    """The source normals the kernels read: the given ones with ``params.oriented``, else an unread stand-in."""
+    if not params.oriented:
+        return np.zeros((1, 2))
+    if normals is None:
+        raise ValueError("IcpParams.oriented needs the source normals")
+    normals = np.ascontiguousarray(normals, dtype=float)
+    if normals.shape != source.shape:
+        raise ValueError(f"source normals {normals.shape} do not match the source points {source.shape}")
+    return normals
+
+
 @njit(cache=True, nogil=True)
-def _icp_point_to_line(src, points, lines, usable, ox, oy, cell_m, width, height, starts, order, x,
-                       max_iterations, max_corr, min_corr, huber_m, tol_m, tol_rad, min_inliers):
+def _same_side(src_normals, i, c, s, nx, ny) -> bool:
+    """Source point i's normal, rotated by (c, s), faces the same way as the reference normal (nx, ny)."""
+    mx = c * src_normals[i, 0] - s * src_normals[i, 1]
+    my = s * src_normals[i, 0] + c * src_normals[i, 1]
+    return mx * nx + my * ny > 0.0
+
+
+@njit(cache=True, nogil=True)
+def _icp_point_to_line(src, src_normals, oriented, points, lines, usable, ox, oy, cell_m, width, height, starts,
+                       order, x, max_iterations, max_corr, min_corr, huber_m, tol_m, tol_rad, min_inliers):
     """Point-to-line Gauss-Newton from ``x`` (updated in place): per iteration associate every source
-    point with its nearest line-like reference point within the shrinking gate, Huber-weight the
-    residuals, solve the 3x3 normal equations. Returns (status, pairs, iterations, converged)."""
+    point with its nearest line-like reference point within the shrinking gate (with ``oriented``,
+    only if their normals face the same way), Huber-weight the residuals, solve the 3x3 normal
+    equations. Returns (status, pairs, iterations, converged)."""
     n = src.shape[0]
     it = 0
     for it in range(1, max_iterations + 1):
@@ -208,6 +236,8 @@ def _icp_point_to_line(src, points, lines, usable, ox, oy, cell_m, width, height
             if j < 0 or not usable[j]:
                 continue
             nx, ny = lines[j, 0], lines[j, 1]
+            if oriented and not _same_side(src_normals, i, c, s, nx, ny):
+                continue
             r = nx * qx + ny * qy - lines[j, 2]
             j2 = ny * (qx - x[0]) - nx * (qy - x[1])
             w = min(1.0, huber_m / max(abs(r), 1e-12))
@@ -242,8 +272,8 @@ def _icp_point_to_line(src, points, lines, usable, ox, oy, cell_m, width, height
 
 
 @njit(cache=True, nogil=True)
-def _final_point_to_line(src, points, lines, planar, ox, oy, cell_m, width, height, starts, order, x, gate,
-                         jtj, ata):
+def _final_point_to_line(src, src_normals, oriented, points, lines, planar, ox, oy, cell_m, width, height, starts,
+                         order, x, gate, jtj, ata):
     """Pairs at the tightest gate: fills J^T J (3, 3) and A^T A (3, 3) of Censi's closed form (see
     :func:`censi_information`), returns (pairs, sum of squared residuals)."""
     c, s = math.cos(x[2]), math.sin(x[2])
@@ -257,6 +287,8 @@ def _final_point_to_line(src, points, lines, planar, ox, oy, cell_m, width, heig
         if j < 0 or not planar[j]:
             continue
         nx, ny = lines[j, 0], lines[j, 1]
+        if oriented and not _same_side(src_normals, i, c, s, nx, ny):
+            continue
         r = nx * qx + ny * qy - lines[j, 2]
         jac = (nx, ny, ny * (qx - x[0]) - nx * (qy - x[1]))
         # sensitivity to the source range (along the beam) and to the reference point (along n)
@@ -272,12 +304,12 @@ def _final_point_to_line(src, points, lines, planar, ox, oy, cell_m, width, heig
     return pairs, sq
 
 
-def _finish_point_to_line(source, reference, x, params, iterations, converged) -> IcpResult:
+def _finish_point_to_line(source, normals, reference, x, params, iterations, converged) -> IcpResult:
     """Final association at the tightest gate; quality figures and Censi covariance."""
     g = reference.grid
     jtj, ata = np.zeros((3, 3)), np.zeros((3, 3))
-    n_in, sq = _final_point_to_line(source, g.points, reference.lines, reference.planar, g.origin[0], g.origin[1],
-                                    g.cell_m, g.width, g.height, g.starts, g.order, x,
+    n_in, sq = _final_point_to_line(source, normals, params.oriented, g.points, reference.lines, reference.planar,
+                                    g.origin[0], g.origin[1], g.cell_m, g.width, g.height, g.starts, g.order, x,
                                     params.min_correspondence_m, jtj, ata)
     if n_in < params.min_inliers:
         raise DegenerateMatch(f"only {n_in} inliers after convergence")
@@ -436,7 +468,8 @@ def _safe_inverse(m: np.ndarray) -> np.ndarray:
 
 
 def recover_from_local_minimum(source, reference, result: IcpResult, params: IcpParams,
-                               quality_threshold_m2: float, offset_m: float, offset_rad: float):
+                               quality_threshold_m2: float, offset_m: float, offset_rad: float,
+                               source_normals: np.ndarray | None = None):
     """Seed 003 §III: when the quality is poor, restart ICP from perturbed guesses, keep the best.
 
     Perturbs x and y by ±offset_m (eqs. 20-21) and theta by ±offset_rad, and
@@ -449,7 +482,7 @@ def recover_from_local_minimum(source, reference, result: IcpResult, params: Icp
     for d in ((offset_m, 0, 0), (-offset_m, 0, 0), (0, offset_m, 0), (0, -offset_m, 0),
               (0, 0, offset_rad), (0, 0, -offset_rad)):
         try:
-            cand = match(source, reference, base + np.asarray(d), params)
+            cand = match(source, reference, base + np.asarray(d), params, source_normals)
         except DegenerateMatch:
             continue
         if score_match(cand) < score_match(best):

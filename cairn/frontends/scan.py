@@ -105,7 +105,8 @@ def first_in_voxel(points, voxel_m, preferred):
 
 def scan_normals(points: np.ndarray, angle_increment_rad: float, span_m: float = 0.25,
                  planarity: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (n, 2) and a line-likeness mask (n,) of beam-ordered points (n, 2), sensor frame, m.
+    """Unit normals (n, 2), each on the side of its surface the sensor saw (towards the sensor), and a
+    line-likeness mask (n,) of beam-ordered points (n, 2), sensor frame, m.
 
     Each point's normal is the PCA of the consecutive points within about
     ``span_m`` along the scan, never across a range discontinuity (adaptive
@@ -157,5 +158,8 @@ def _normals_kernel(points, increment, span_m, planarity, normals, planar):
         root = math.sqrt(max(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
         lam_min, lam_max = half_tr - root, half_tr + root
         phi = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
-        normals[i, 0], normals[i, 1] = -math.sin(phi), math.cos(phi)
+        nx, ny = -math.sin(phi), math.cos(phi)
+        if nx * x[i] + ny * y[i] > 0.0:       # towards the sensor: the side of the surface it saw
+            nx, ny = -nx, -ny
+        normals[i, 0], normals[i, 1] = nx, ny
         planar[i] = count >= 3 and lam_min <= planarity * max(lam_max, 1e-12) and lam_max > 0

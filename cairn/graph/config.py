@@ -144,6 +144,9 @@ class LoopClosure(_Strict):
     wide_local_map_keyframes: int = Field(15, ge=0, description="the same, for searches wider than 1.5 m")
     min_inlier_ratio: float = Field(0.4, ge=0, le=1)
     max_rmse_m: float = Field(0.03, gt=0)
+    oriented_matching: bool = Field(
+        True, description="verification pairs a point only with map points that saw the same side of a surface: "
+                          "the front of a thin wall or a rack never aligns with its back")
     min_window_m: float = Field(0.3, gt=0, description="smallest correlative search half-width")
     icp_basin_m: float = Field(0.4, gt=0, description="within this uncertainty ICP alone is trusted to converge")
     icp_basin_rad: float = Field(0.12, gt=0)

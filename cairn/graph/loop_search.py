@@ -16,6 +16,7 @@ import numpy as np
 
 from cairn.frontends.odometry import start_to_end_frame
 from cairn.frontends.pose2d import wrap_angle
+from cairn.frontends.submap import OrientedScan
 from cairn.graph.background import BackgroundWorker
 from cairn.graph.backend import PoseGraph
 from cairn.graph.config import LoopClosure
@@ -60,8 +61,8 @@ class LoopSearch:
         """Something other than a loop moved old keyframes (a batch, spots, refinement)."""
         self._poses = None
 
-    def keyframe(self, k: int, points_base: np.ndarray, estimate: np.ndarray) -> bool:
-        """Keyframe k (its points (m, 2), base frame; its initial estimate (3,)) is in the graph, not yet
+    def keyframe(self, k: int, scan: OrientedScan, estimate: np.ndarray) -> bool:
+        """Keyframe k (its points with normals, base frame; its initial estimate (3,)) is in the graph, not yet
         optimised: the previous keyframe's search lands, and keyframe k's is proposed and handed to the
         verification thread. True when a loop added corrects the estimate by more than
         ``DEFER_M`` / ``DEFER_RAD``: then ``land`` optimises at once; smaller corrections wait for the
@@ -72,7 +73,7 @@ class LoopSearch:
         poses = self._search_poses(k, estimate)
         j = self.closer.propose(k, poses, track.path_m, track.drift_var)
         if j is not None:
-            job = self.closer.prepare(j, k, poses, track.chain, track.drift_var, track.scans, points_base,
+            job = self.closer.prepare(j, k, poses, track.chain, track.drift_var, track.scans, scan,
                                       track.segment)
             if job is not None:
                 self._inflight = (job, self._submit(job), poses, track.drift_var)

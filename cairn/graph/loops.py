@@ -80,6 +80,7 @@ class VerifyJob:
     anchor2scans: np.ndarray      # (m, 3) the local map's keyframes in j's frame, by the sequential chain
     scans: tuple[OrientedScan, ...]
     source: np.ndarray            # (n, 2) k's points, base frame
+    source_normals: np.ndarray    # (n, 2) their normals, towards the sensor
     last_wide_search: int         # keyframe of the last wide search (they are rate-limited)
 
 
@@ -105,7 +106,8 @@ class LoopVerifier:
 
     def __init__(self, cfg: LoopClosure, icp: IcpParams, covariance_inflation: float):
         self.cfg = cfg
-        self.icp = icp
+        # a loop pairs only points that saw the same side of a surface (icp.IcpParams.oriented)
+        self.icp = replace(icp, oriented=cfg.oriented_matching)
         self.inflation = covariance_inflation
         self._local_maps: OrderedDict[tuple, tuple] = OrderedDict()   # key -> (reference, grids, conditioning)
         self.reason = ""
@@ -126,7 +128,7 @@ class LoopVerifier:
             return VerifyOutcome(match, "" if match else self.reason, counts, wide_search, map_made)
 
         cfg = self.cfg
-        guess, win_xy, win_th, source = job.guess, job.window_m, job.window_rad, job.source
+        guess, win_xy, win_th, source = job.guess, job.window_m, job.window_rad, (job.source, job.source_normals)
         entry = self._local_map(job)
         if entry is None:
             self.reason = "local map too small"
@@ -157,7 +159,7 @@ class LoopVerifier:
             wide_search = far
             # a far search works on a 0.1 m lattice (ICP refines it): a quarter of the cells
             grid, coarse = self._grids(job.key, 0.1 if far else 0.05, 4)
-            corr = search(source, grid, guess, win_xy, win_th, coarse_factor=4,
+            corr = search(source[0], grid, guess, win_xy, win_th, coarse_factor=4,
                           step_theta_rad=np.radians(2.0 if far else 1.0), coarse=coarse,
                           heading_only=corridor_search)
             if corr.score < 0.3 or corr.runner_up > 0.9 * corr.score:
@@ -187,16 +189,17 @@ class LoopVerifier:
         """The match leaves a direction of travel free: degenerate, or too ill-conditioned for a wide search."""
         return res.degenerate or (wide and _conditioning(res.information[:2, :2]) < self.cfg.min_conditioning)
 
-    def _refine(self, source, reference, start, wide: bool) -> IcpResult | None:
+    def _refine(self, source: tuple[np.ndarray, np.ndarray], reference, start, wide: bool) -> IcpResult | None:
         """ICP (with seed 003's recovery) from ``start``; None unless the match passes the quality gates.
 
         A corridor match passes only if corridor loops are on (see :func:`without_along_track`)."""
         cfg = self.cfg
         try:
-            res = match(source, reference, start, self.icp)
-            res = recover_from_local_minimum(source, reference, res, self.icp,
+            points, normals = source
+            res = match(points, reference, start, self.icp, normals)
+            res = recover_from_local_minimum(points, reference, res, self.icp,
                                              quality_threshold_m2=cfg.max_rmse_m ** 2,
-                                             offset_m=0.25, offset_rad=0.1)
+                                             offset_m=0.25, offset_rad=0.1, source_normals=normals)
         except DegenerateMatch as exc:
             self.reason = f"icp: {exc}"
             return None
@@ -296,18 +299,19 @@ class LoopCloser:
         return scale * np.sqrt(var_xy), scale * np.sqrt(dv[:, 1])
 
     def verify(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
-               scans: list[OrientedScan], source: np.ndarray) -> LoopMatch | None:
+               scans: list[OrientedScan], source: OrientedScan) -> LoopMatch | None:
         """Verify the candidate in this thread: ``prepare``, then ``LoopVerifier.run``, then ``finish``."""
         job = self.prepare(j, k, poses, chain, drift_var, scans, source)
         return None if job is None else self.finish(job, self.verifier.run(job))
 
     def prepare(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
-                scans: list[OrientedScan], source: np.ndarray, segments: np.ndarray | None = None) -> VerifyJob | None:
+                scans: list[OrientedScan], source: OrientedScan, segments: np.ndarray | None = None) -> VerifyJob | None:
         """Candidate j for keyframe k as a self-contained job (``LoopVerifier.run``); None without a local map.
 
         poses (n, 3) global estimates (for the guess and the search window); chain (n, 3) poses
         composed from sequential edges only (for placing j's neighbours consistently); source
-        (m, 2) k's points, base frame; segments (n,) graph.keyframes' runs of chained keyframes.
+        k's points with their normals, base frame; segments (n,) graph.keyframes' runs of chained
+        keyframes.
         """
         cfg = self.cfg
         guess = between(poses[j], poses[k])
@@ -334,7 +338,7 @@ class LoopCloser:
         self._extents[key] = (lo, hi)
         anchor2scans = between(chain[j], chain[lo:hi])
         return VerifyJob(j, k, guess, win_xy, win_th, (j, half, lo, hi), anchor2scans, tuple(scans[lo:hi]),
-                         np.asarray(source, float), self._last_wide_search)
+                         np.asarray(source.points, float), np.asarray(source.normals, float), self._last_wide_search)
 
     def finish(self, job: VerifyJob, outcome: VerifyOutcome) -> LoopMatch | None:
         """Book a job's outcome -- counters, the pacing of later searches -- and return its match or None."""

@@ -240,7 +240,7 @@ class SlamPipeline:
             self._loops.closer.note_revisit(parent, node)
         if self._lines is not None:
             self._lines.keyframe(node, estimate, points_laser, scan.angle_increment)
-        if self._search_loops and self._loops.keyframe(node, oriented.points, estimate):
+        if self._search_loops and self._loops.keyframe(node, oriented, estimate):
             self._loops.land()
             self._revisits.forget_maps()
             self._since_update = 0
