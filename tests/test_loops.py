@@ -412,4 +412,4 @@ def test_a_rack_seen_from_the_next_aisle_does_not_close_a_loop_onto_its_far_face
     aliased = closer(oriented_matching=False).verify(j, k, estimate, poses, drift, scans, scans[k])
     assert aliased is not None                             # the north face on the south one, 1.2 m off
     np.testing.assert_allclose(compose(poses[j], aliased.measurement)[:2], estimate[k, :2], atol=0.02)
-    assert closer().verify(j, k, estimate, poses, drift, scans, scans[k]) is None
+    assert closer(oriented_matching=True).verify(j, k, estimate, poses, drift, scans, scans[k]) is None

@@ -145,8 +145,9 @@ class LoopClosure(_Strict):
     min_inlier_ratio: float = Field(0.4, ge=0, le=1)
     max_rmse_m: float = Field(0.03, gt=0)
     oriented_matching: bool = Field(
-        True, description="verification pairs a point only with map points that saw the same side of a surface: "
-                          "the front of a thin wall or a rack never aligns with its back")
+        False, description="verification pairs a point only with map points that saw the same side of a surface: "
+                           "the front of a rack or a thick wall never aligns with its back (on: racks and shelving; "
+                           "off: a thin wall's two faces may close a loop through it)")
     min_window_m: float = Field(0.3, gt=0, description="smallest correlative search half-width")
     icp_basin_m: float = Field(0.4, gt=0, description="within this uncertainty ICP alone is trusted to converge")
     icp_basin_rad: float = Field(0.12, gt=0)
