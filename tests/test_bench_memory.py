@@ -21,7 +21,7 @@ def test_a_session_adds_only_its_own_memory_to_the_warmed_up_server(tmp_path, ca
     assert report["sessions"] == 1
     assert "replayed 300 scans" in report["replays"][0]
     assert report["idle_mb"] > 100                      # the interpreter, numpy, GTSAM, the kernels
-    assert report["added_mb"] > 0
-    # what the session wrote (heap): 5.6 MiB on this log. (Its PSS moves with what other processes
-    # on the machine map of the same libraries, so it is not the figure to hold here.)
+    # what the session wrote (heap): 5.6 MiB on this log. Its PSS is not the figure to hold here: it
+    # moves with what other processes on the machine map of the same libraries (under the parallel
+    # suite it went from 14.2 MiB added to 0.1 MiB less than idle)
     assert 0 < report["added_written_mb"] < 8.0
