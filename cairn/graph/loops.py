@@ -106,7 +106,7 @@ class LoopVerifier:
 
     def __init__(self, cfg: LoopClosure, icp: IcpParams, covariance_inflation: float):
         self.cfg = cfg
-        # a loop pairs only points that saw the same side of a surface (icp.IcpParams.oriented)
+        # with oriented_matching, only points that saw the same side of a surface pair (IcpParams.oriented)
         self.icp = replace(icp, oriented=cfg.oriented_matching)
         self.inflation = covariance_inflation
         self._local_maps: OrderedDict[tuple, tuple] = OrderedDict()   # key -> (reference, grids, conditioning)
