@@ -293,6 +293,13 @@ def format_report(r: dict[str, Any]) -> str:
     ])
 
 
+def checkout_env() -> dict[str, str]:
+    """This process's environment with the checkout first on PYTHONPATH: for the child processes a bench starts."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+    return env
+
+
 class _OwnServer:
     """``python -m cairn.server`` on a free loopback port with a throw-away data dir."""
 
@@ -309,8 +316,7 @@ class _OwnServer:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
         data_dir = tempfile.mkdtemp(prefix="cairn-load-")
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+        env = checkout_env()
         env.setdefault("CAIRN_LOG_LEVEL", "warning")
         if api_key:
             env["CAIRN_API_KEYS"] = api_key

@@ -12,7 +12,6 @@ with them, the written pages only with what the server itself holds.
 """
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
@@ -21,7 +20,7 @@ from typing import Any
 
 import httpx
 
-from cairn.bench.load import REPO_ROOT, LoadError, _MemorySampler, _OwnServer, tree_pss_mb
+from cairn.bench.load import LoadError, _MemorySampler, _OwnServer, checkout_env, tree_pss_mb
 
 SETTLE_S = 2.0          # after /healthz says ready: the start-up's last allocations
 READY_TIMEOUT_S = 300.0  # a first start after an install compiles the kernels
@@ -41,8 +40,7 @@ def bench_memory(log: Path, sessions: int = 1, settle_s: float = SETTLE_S) -> di
         idle_written = tree_pss_mb(server.pid, WRITTEN)
         if idle is None or idle_written is None:
             raise LoadError("the server's memory cannot be read (no /proc?)")
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+        env = checkout_env()
         sampler, written = _MemorySampler(server.pid), _MemorySampler(server.pid, fields=WRITTEN)
         sampler.start()
         written.start()

@@ -194,10 +194,13 @@ def match(source: np.ndarray, reference: ReferenceCloud, initial_guess, params: 
 _OK, _TOO_FEW, _SINGULAR = 0, 1, 2
 
 
+_NO_NORMALS = np.zeros((1, 2))     # what the kernels get without ``oriented``: never read
+
+
 def _source_normals(source: np.ndarray, normals: np.ndarray | None, params: IcpParams) -> np.ndarray:
     """The source normals the kernels read: the given ones with ``params.oriented``, else an unread stand-in."""
     if not params.oriented:
-        return np.zeros((1, 2))
+        return _NO_NORMALS
     if normals is None:
         raise ValueError("IcpParams.oriented needs the source normals")
     normals = np.ascontiguousarray(normals, dtype=float)

@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 # One and a half laps of a square route in an 8 m room with a pillar, a scan every 0.2 m: keyframes,
 # lines, loop closures, their retraction check, the map refinement and the map's rendering all run
-# (about 0.3 s)
+# (about 0.4 s)
 WARM_UP_SIDES = 6
 _ROOM_M, _ROUTE_INSET_M, _STEP_M, _TURN_STEPS = 8.0, 2.0, 0.2, 6
 
@@ -37,9 +37,8 @@ _done: dict | None = None     # this process's warm-up, once done
 
 def warm_up(sides: int = WARM_UP_SIDES) -> dict:
     """Load every compiled kernel, then map a simulated drive along ``sides`` sides of a square
-    (:func:`warm_up_drive`)
-    through a fresh pipeline (settled, its map rendered as a PNG) and drop it; once per process (a
-    second call returns the first's figures). Returns {"kernels_s", "session_s", "keyframes", "loops"}."""
+    (:func:`warm_up_drive`) through a fresh pipeline (settled, its map rendered as a PNG) and drop
+    it; once per process (a second call returns the first's figures). Returns {"kernels_s", "session_s", "keyframes", "loops"}."""
     global _done
     if _done is not None:
         return _done
