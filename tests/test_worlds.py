@@ -159,6 +159,26 @@ def test_scan_flaws_follow_the_laser_spec():
     assert robust_sigma == pytest.approx(expected, rel=0.15)
 
 
+
+
+def test_mixed_pixels_fall_on_either_side_of_a_depth_edge():
+    # A laser has no handedness: the spot straddling an edge is the beam before it as often as the
+    # one after. Always the first beam (in scan order) would bias a matcher's heading on every edge.
+    from dataclasses import replace
+    laser = replace(get_world("office").laser, mixed_pixel=1.0, stray=0.0, dropout=0.0, far_dropout=0.0,
+                    range_sigma_m=0.0, range_sigma_per_m=0.0)
+    rng = np.random.default_rng(5)
+    pose = [2.0, 3.0, 0.3]
+    exact = cast_rays(ROOM, pose, laser.angles_rad, laser.max_range_m)
+    edges = np.flatnonzero(np.abs(np.diff(exact)) > laser.edge_m)       # the pillar's two silhouettes
+    assert edges.size == 2
+    before = after = 0
+    for _ in range(100):
+        mixed = np.abs(simulate_world_scan(ROOM, laser, pose, 0.0, rng).ranges - exact) > 1e-9
+        assert np.all(mixed[edges] | mixed[edges + 1]) and mixed.sum() == edges.size   # one beam per edge
+        before += int(mixed[edges].sum())
+        after += int(mixed[edges + 1].sum())
+    assert 0.35 < before / (before + after) < 0.65
 # -- the referee's odometry noise --------------------------------------------------------
 
 MOTIONS = [(0.4, 0.0, 0.0), (0.35, 0.02, 0.3), (0.0, 0.0, 0.4)]      # straight, drive and turn, turn in place

@@ -168,14 +168,22 @@ def simulate_world_scan(geometry: Geometry, laser: LaserSpec, laser2map, stamp: 
     true_r = cast_rays(geometry, laser2map, laser.angles_rad, laser.max_range_m, rng, laser.glass)
     hit = np.isfinite(true_r)
     r = np.where(hit, true_r, np.nan)
-    # Mixed pixels: a spot straddling a depth edge returns a blend of the two ranges
+    # Mixed pixels: a spot straddling a depth edge returns a blend of the two ranges. The edge lies
+    # between beams i and i + 1, and either one's spot may straddle it: the side is drawn, so the
+    # scan has no handedness (always the first beam would bias a matcher's heading on every edge).
     if laser.mixed_pixel > 0:
         nxt = np.roll(r, -1)
         edge = hit & np.roll(hit, -1) & (np.abs(nxt - r) > laser.edge_m)
         edge[-1] = False
         blend = edge & (rng.random(n) < laser.mixed_pixel)
         w = rng.random(n)
-        r = np.where(blend, w * r + (1 - w) * nxt, r)
+        mixed = w * r + (1 - w) * nxt                   # on the ray of beam i or of beam i + 1
+        first = rng.random(n) < 0.5
+        out = r.copy()
+        out[blend & first] = mixed[blend & first]
+        later = np.flatnonzero(blend & ~first) + 1
+        out[later] = mixed[later - 1]
+        r = out
     # Stray returns: something small in the beam, anywhere before the surface
     stray = rng.random(n) < laser.stray
     reach = np.minimum(np.where(hit, r, laser.max_range_m), STRAY_REACH_M)
