@@ -6,6 +6,7 @@ import importlib.util
 import json
 import math
 import random
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -159,12 +160,9 @@ def test_scan_flaws_follow_the_laser_spec():
     assert robust_sigma == pytest.approx(expected, rel=0.15)
 
 
-
-
 def test_mixed_pixels_fall_on_either_side_of_a_depth_edge():
     # A laser has no handedness: the spot straddling an edge is the beam before it as often as the
     # one after. Always the first beam (in scan order) would bias a matcher's heading on every edge.
-    from dataclasses import replace
     laser = replace(get_world("office").laser, mixed_pixel=1.0, stray=0.0, dropout=0.0, far_dropout=0.0,
                     range_sigma_m=0.0, range_sigma_per_m=0.0)
     rng = np.random.default_rng(5)
@@ -179,6 +177,8 @@ def test_mixed_pixels_fall_on_either_side_of_a_depth_edge():
         before += int(mixed[edges].sum())
         after += int(mixed[edges + 1].sum())
     assert 0.35 < before / (before + after) < 0.65
+
+
 # -- the referee's odometry noise --------------------------------------------------------
 
 MOTIONS = [(0.4, 0.0, 0.0), (0.35, 0.02, 0.3), (0.0, 0.0, 0.4)]      # straight, drive and turn, turn in place
