@@ -177,13 +177,13 @@ def simulate_world_scan(geometry: Geometry, laser: LaserSpec, laser2map, stamp: 
         edge[-1] = False
         blend = edge & (rng.random(n) < laser.mixed_pixel)
         w = rng.random(n)
-        mixed = w * r + (1 - w) * nxt                   # on the ray of beam i or of beam i + 1
+        mixed = w * r + (1 - w) * nxt                   # edge i's blend, from the unmixed ranges
         first = rng.random(n) < 0.5
-        out = r.copy()
-        out[blend & first] = mixed[blend & first]
-        later = np.flatnonzero(blend & ~first) + 1
-        out[later] = mixed[later - 1]
-        r = out
+        on_first = blend & first                        # the beam before the edge
+        on_next = np.flatnonzero(blend & ~first) + 1    # the beam after it
+        r = r.copy()
+        r[on_first] = mixed[on_first]
+        r[on_next] = mixed[on_next - 1]
     # Stray returns: something small in the beam, anywhere before the surface
     stray = rng.random(n) < laser.stray
     reach = np.minimum(np.where(hit, r, laser.max_range_m), STRAY_REACH_M)

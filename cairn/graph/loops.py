@@ -305,7 +305,8 @@ class LoopCloser:
         return None if job is None else self.finish(job, self.verifier.run(job))
 
     def prepare(self, j: int, k: int, poses: np.ndarray, chain: np.ndarray, drift_var: np.ndarray,
-                scans: list[OrientedScan], source: OrientedScan, segments: np.ndarray | None = None) -> VerifyJob | None:
+                scans: list[OrientedScan], source: OrientedScan,
+                segments: np.ndarray | None = None) -> VerifyJob | None:
         """Candidate j for keyframe k as a self-contained job (``LoopVerifier.run``); None without a local map.
 
         poses (n, 3) global estimates (for the guess and the search window); chain (n, 3) poses

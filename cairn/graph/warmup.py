@@ -38,7 +38,8 @@ _done: dict | None = None     # this process's warm-up, once done
 def warm_up(sides: int = WARM_UP_SIDES) -> dict:
     """Load every compiled kernel, then map a simulated drive along ``sides`` sides of a square
     (:func:`warm_up_drive`) through a fresh pipeline (settled, its map rendered as a PNG) and drop
-    it; once per process (a second call returns the first's figures). Returns {"kernels_s", "session_s", "keyframes", "loops"}."""
+    it; once per process (a second call returns the first's figures).
+    Returns {"kernels_s", "session_s", "keyframes", "loops"}."""
     global _done
     if _done is not None:
         return _done
